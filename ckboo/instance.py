@@ -1,0 +1,386 @@
+"""The problem instance: one validated, immutable description of a beam-orientation problem.
+
+An instance file (JSON, ``"format": "ck-boo-instance/1"``) is the only thing a solver, the
+evaluator or the harness needs. Loading validates every field and fails with one message that
+names the file, the field and the value, so that a bad file never reaches a solver as a
+silently wrong matrix. The matrices every solver needs (scaled distances, per-beam dose scores,
+pairwise spread penalties, the allowed-edge mask) are derived once and cached.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ckboo.atomic import write_text_atomic
+
+FORMAT = "ck-boo-instance/1"
+ROLES = ("target", "oar")
+SPEC_FIELDS = (
+    "format", "name", "n_beams", "home", "isocenter_mm", "coords_mm", "structures", "dose",
+    "spread_K", "return_home", "forbidden", "clinical_order",
+)
+REQUIRED_FIELDS = tuple(f for f in SPEC_FIELDS if f not in ("forbidden", "clinical_order"))
+
+
+class InstanceError(ValueError):
+    """An instance file or dict that breaks the format; the message names file, field and value."""
+
+    def __init__(self, source: str, field_name: str, problem: str, value: Any = None):
+        shown = repr(value)
+        if len(shown) > 120:
+            shown = shown[:117] + "..."
+        super().__init__(f"{source}: field '{field_name}': {problem} (value: {shown})")
+        self.source = source
+        self.field = field_name
+        self.value = value
+
+
+@dataclass(frozen=True)
+class Structure:
+    role: str
+    weight: float
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Instance:
+    """A validated instance. Build it with :meth:`from_dict` or :func:`load_instance`."""
+
+    name: str
+    n_beams: int
+    home: int
+    isocenter: np.ndarray
+    coords: np.ndarray
+    structures: Mapping[str, Structure]
+    dose: Mapping[str, np.ndarray]
+    spread_K: float
+    return_home: bool
+    forbidden: tuple[tuple[int, int], ...] = ()
+    clinical_order: tuple[int, ...] | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    # ----- construction -------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "<memory>") -> Instance:
+        return cls(**_validated_fields(data, source), source=source)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "format": FORMAT,
+            "name": self.name,
+            "n_beams": self.n_beams,
+            "home": self.home,
+            "isocenter_mm": [float(v) for v in self.isocenter],
+            "coords_mm": [[float(v) for v in row] for row in self.coords],
+            "structures": {k: {"role": s.role, "weight": s.weight} for k, s in self.structures.items()},
+            "dose": {k: [float(v) for v in arr] for k, arr in self.dose.items()},
+            "spread_K": self.spread_K,
+            "return_home": self.return_home,
+        }
+        if self.forbidden:
+            out["forbidden"] = [list(e) for e in self.forbidden]
+        if self.clinical_order is not None:
+            out["clinical_order"] = list(self.clinical_order)
+        out.update(self.extra)
+        return out
+
+    def with_changes(self, **changes: Any) -> Instance:
+        """A new validated instance with some spec fields replaced (e.g. ``n_beams=8``)."""
+        data = self.to_dict()
+        data.update(changes)
+        return Instance.from_dict(data, source=self.source)
+
+    # ----- basic sizes --------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return int(self.coords.shape[0])
+
+    @cached_property
+    def beam_nodes(self) -> np.ndarray:
+        """Indices of all candidate beams (every node except home), ascending."""
+        return _ro(np.array([i for i in range(self.n_nodes) if i != self.home], dtype=np.int64))
+
+    @cached_property
+    def target(self) -> str:
+        return next(k for k, s in self.structures.items() if s.role == "target")
+
+    @cached_property
+    def oars(self) -> tuple[str, ...]:
+        return tuple(k for k, s in self.structures.items() if s.role == "oar")
+
+    # ----- derived matrices (cached) ------------------------------------------------------
+    @cached_property
+    def scale(self) -> float:
+        """L: the largest extent of the node coordinates over the three axes (home included)."""
+        return float(np.max(self.coords.max(axis=0) - self.coords.min(axis=0)))
+
+    @cached_property
+    def dist_mm(self) -> np.ndarray:
+        diff = self.coords[:, None, :] - self.coords[None, :, :]
+        return _ro(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
+
+    @cached_property
+    def dist(self) -> np.ndarray:
+        """Distances divided by :attr:`scale`: the objective's distance unit."""
+        return _ro(self.dist_mm / self.scale)
+
+    @cached_property
+    def directions(self) -> np.ndarray:
+        """Unit vectors from the isocenter to each node (the beam axes, reversed)."""
+        v = self.coords - self.isocenter
+        return _ro(v / np.linalg.norm(v, axis=1, keepdims=True))
+
+    @cached_property
+    def beam_score(self) -> np.ndarray:
+        """f_b = sum_oar w_oar dose[oar][b] / (w_target dose[target][b]); 0 at home."""
+        tgt = self.structures[self.target]
+        oar = np.zeros(self.n_nodes)
+        for name in self.oars:
+            oar += self.structures[name].weight * self.dose[name]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = oar / (tgt.weight * self.dose[self.target])
+        f[self.home] = 0.0
+        return _ro(f)
+
+    @cached_property
+    def spread(self) -> np.ndarray:
+        """s_ab = K / (1 - cos alpha_ab) for beams a != b; 0 on the diagonal and for home."""
+        cos = np.clip(self.directions @ self.directions.T, -1.0, 1.0)
+        with np.errstate(divide="ignore"):
+            s = self.spread_K / (1.0 - cos) if self.spread_K > 0 else np.zeros_like(cos)
+        np.fill_diagonal(s, 0.0)
+        s[self.home, :] = 0.0
+        s[:, self.home] = 0.0
+        return _ro(s)
+
+    @cached_property
+    def allowed(self) -> np.ndarray:
+        """allowed[i, j]: the robot may travel i -> j (undirected; False on the diagonal)."""
+        a = ~np.eye(self.n_nodes, dtype=bool)
+        for i, j in self.forbidden:
+            a[i, j] = a[j, i] = False
+        return _ro(a)
+
+    def __repr__(self) -> str:
+        return (
+            f"Instance(name={self.name!r}, n_nodes={self.n_nodes}, n_beams={self.n_beams}, "
+            f"home={self.home}, K={self.spread_K}, forbidden={len(self.forbidden)})"
+        )
+
+
+# ----- file I/O -----------------------------------------------------------------------------
+def load_instance(path: str | os.PathLike) -> Instance:
+    p = Path(path)
+    src = str(p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InstanceError(src, "<file>", f"cannot read file: {exc.strerror}", str(p)) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InstanceError(src, "<file>", f"not valid JSON: {exc.msg} at line {exc.lineno}",
+                            text[max(0, exc.pos - 20): exc.pos + 20]) from None
+    return Instance.from_dict(data, source=src)
+
+
+def save_instance(instance: Instance, path: str | os.PathLike) -> Path:
+    """Write atomically; floats are written with repr so that loading gives the same bits."""
+    return write_text_atomic(path, json.dumps(instance.to_dict(), indent=None) + "\n")
+
+
+# ----- validation ---------------------------------------------------------------------------
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
+def _finite_float(src: str, fld: str, v: Any) -> float:
+    if not _is_num(v):
+        raise InstanceError(src, fld, "must be a number", v)
+    f = float(v)
+    if not math.isfinite(f):
+        raise InstanceError(src, fld, "must be finite", v)
+    return f
+
+
+def _vector(src: str, fld: str, v: Any, length: int | None) -> np.ndarray:
+    if not isinstance(v, list | tuple | np.ndarray):
+        raise InstanceError(src, fld, "must be a list of numbers", v)
+    if length is not None and len(v) != length:
+        raise InstanceError(src, fld, f"must have {length} entries, has {len(v)}", v)
+    return np.array([_finite_float(src, f"{fld}[{i}]", x) for i, x in enumerate(v)], dtype=float)
+
+
+def _node_index(src: str, fld: str, v: Any, n: int) -> int:
+    if not _is_int(v):
+        raise InstanceError(src, fld, "must be an integer node index", v)
+    if not 0 <= int(v) < n:
+        raise InstanceError(src, fld, f"node index out of range 0..{n - 1}", v)
+    return int(v)
+
+
+def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
+    if not isinstance(d, Mapping):
+        raise InstanceError(src, "<root>", "must be a JSON object", type(d).__name__)
+    if d.get("format") != FORMAT:
+        raise InstanceError(src, "format", f"must be {FORMAT!r}", d.get("format"))
+    for f in REQUIRED_FIELDS:
+        if f not in d:
+            raise InstanceError(src, f, "required field is missing", None)
+
+    name = d["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise InstanceError(src, "name", "must be a non-empty string", name)
+
+    coords_raw = d["coords_mm"]
+    if not isinstance(coords_raw, list | tuple | np.ndarray) or len(coords_raw) < 2:
+        raise InstanceError(src, "coords_mm", "must be a list of at least two [x, y, z] nodes",
+                            coords_raw)
+    coords = np.stack([_vector(src, f"coords_mm[{i}]", c, 3) for i, c in enumerate(coords_raw)])
+    n = coords.shape[0]
+    iso = _vector(src, "isocenter_mm", d["isocenter_mm"], 3)
+
+    home = _node_index(src, "home", d["home"], n)
+    n_beam_nodes = n - 1
+    nb = d["n_beams"]
+    if not _is_int(nb):
+        raise InstanceError(src, "n_beams", "must be an integer", nb)
+    if not 1 <= int(nb) <= n_beam_nodes:
+        raise InstanceError(src, "n_beams", f"must be between 1 and the {n_beam_nodes} beam nodes",
+                            nb)
+
+    # geometry: no duplicate nodes, no node at the isocenter
+    extent = float(np.max(coords.max(axis=0) - coords.min(axis=0)))
+    if extent <= 0:
+        raise InstanceError(src, "coords_mm", "all nodes coincide", coords_raw[0])
+    _, first, counts = np.unique(coords, axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        dup_row = coords[first[np.argmax(counts > 1)]]
+        dups = np.flatnonzero(np.all(coords == dup_row, axis=1)).tolist()
+        raise InstanceError(src, "coords_mm", f"duplicate nodes {dups}", dup_row.tolist())
+    radii = np.linalg.norm(coords - iso, axis=1)
+    tol = 1e-9 * max(extent, float(np.max(radii)))
+    if np.any(radii <= tol):
+        i = int(np.argmin(radii))
+        raise InstanceError(src, f"coords_mm[{i}]", "node lies at the isocenter", coords[i].tolist())
+
+    structures_raw = d["structures"]
+    if not isinstance(structures_raw, Mapping) or not structures_raw:
+        raise InstanceError(src, "structures", "must be a non-empty object", structures_raw)
+    structures: dict[str, Structure] = {}
+    for sname, spec in structures_raw.items():
+        fld = f"structures.{sname}"
+        if not isinstance(spec, Mapping):
+            raise InstanceError(src, fld, "must be an object with 'role' and 'weight'", spec)
+        role = spec.get("role")
+        if role not in ROLES:
+            raise InstanceError(src, f"{fld}.role", f"unknown role, expected one of {ROLES}", role)
+        w = _finite_float(src, f"{fld}.weight", spec.get("weight"))
+        if w < 0:
+            raise InstanceError(src, f"{fld}.weight", "must be >= 0", w)
+        structures[str(sname)] = Structure(role=role, weight=w)
+    targets = [k for k, s in structures.items() if s.role == "target"]
+    if len(targets) != 1:
+        raise InstanceError(src, "structures", f"must have exactly one target, found {len(targets)}",
+                            targets)
+    if structures[targets[0]].weight <= 0:
+        raise InstanceError(src, f"structures.{targets[0]}.weight", "target weight must be > 0",
+                            structures[targets[0]].weight)
+
+    dose_raw = d["dose"]
+    if not isinstance(dose_raw, Mapping):
+        raise InstanceError(src, "dose", "must be an object {structure: [dose per node]}", dose_raw)
+    missing = [k for k in structures if k not in dose_raw]
+    if missing:
+        raise InstanceError(src, "dose", f"no dose for structure(s) {missing}", sorted(dose_raw))
+    unknown = [k for k in dose_raw if k not in structures]
+    if unknown:
+        raise InstanceError(src, "dose", f"dose for unknown structure(s) {unknown}",
+                            sorted(structures))
+    dose: dict[str, np.ndarray] = {}
+    for sname in structures:
+        arr = _vector(src, f"dose.{sname}", dose_raw[sname], n)
+        neg = np.flatnonzero(arr < 0)
+        if neg.size:
+            raise InstanceError(src, f"dose.{sname}[{int(neg[0])}]", "dose must be >= 0",
+                                float(arr[neg[0]]))
+        dose[sname] = _ro(arr)
+    tgt = dose[targets[0]]
+    zero = [i for i in range(n) if i != home and tgt[i] <= 0]
+    if zero:
+        raise InstanceError(src, f"dose.{targets[0]}[{zero[0]}]",
+                            "target dose must be > 0 for every beam node", float(tgt[zero[0]]))
+
+    K = _finite_float(src, "spread_K", d["spread_K"])
+    if K < 0:
+        raise InstanceError(src, "spread_K", "must be >= 0", K)
+    if K > 0:
+        dirs = (coords - iso) / radii[:, None]
+        beams = [i for i in range(n) if i != home]
+        cos = dirs[beams] @ dirs[beams].T
+        np.fill_diagonal(cos, -1.0)
+        if np.max(cos) >= 1.0 - 1e-12:
+            a, b = np.unravel_index(int(np.argmax(cos)), cos.shape)
+            raise InstanceError(src, "coords_mm",
+                                f"beam nodes {beams[a]} and {beams[b]} lie on one ray from the "
+                                "isocenter (infinite spread penalty)", [beams[a], beams[b]])
+
+    rh = d["return_home"]
+    if not isinstance(rh, bool):
+        raise InstanceError(src, "return_home", "must be true or false", rh)
+
+    forbidden_raw = d.get("forbidden", [])
+    if not isinstance(forbidden_raw, list | tuple):
+        raise InstanceError(src, "forbidden", "must be a list of [i, j] pairs", forbidden_raw)
+    edges: set[tuple[int, int]] = set()
+    for k, e in enumerate(forbidden_raw):
+        if not isinstance(e, list | tuple) or len(e) != 2:
+            raise InstanceError(src, f"forbidden[{k}]", "must be a pair [i, j]", e)
+        i = _node_index(src, f"forbidden[{k}][0]", e[0], n)
+        j = _node_index(src, f"forbidden[{k}][1]", e[1], n)
+        if i == j:
+            raise InstanceError(src, f"forbidden[{k}]", "an edge needs two different nodes", e)
+        edges.add((min(i, j), max(i, j)))
+
+    order = d.get("clinical_order")
+    if order is not None:
+        if not isinstance(order, list | tuple):
+            raise InstanceError(src, "clinical_order", "must be a list of node indices", order)
+        idx = [_node_index(src, f"clinical_order[{k}]", v, n) for k, v in enumerate(order)]
+        if home in idx:
+            raise InstanceError(src, "clinical_order", "must not contain home", home)
+        if len(set(idx)) != len(idx):
+            dup = next(v for v in idx if idx.count(v) > 1)
+            raise InstanceError(src, "clinical_order", "duplicate node", dup)
+        if len(idx) != n_beam_nodes:
+            missed = sorted(set(range(n)) - set(idx) - {home})
+            raise InstanceError(src, "clinical_order",
+                                f"must visit all {n_beam_nodes} beam nodes; missing {missed[:10]}",
+                                len(idx))
+        order = tuple(idx)
+
+    extra = {k: v for k, v in d.items() if k not in SPEC_FIELDS}
+    return {
+        "name": name, "n_beams": int(nb), "home": home, "isocenter": _ro(iso),
+        "coords": _ro(coords), "structures": structures, "dose": dose, "spread_K": K,
+        "return_home": rh, "forbidden": tuple(sorted(edges)), "clinical_order": order,
+        "extra": extra,
+    }

@@ -1,0 +1,87 @@
+"""Feasibility-aware sequence construction shared by the constructive solvers.
+
+Without forbidden edges every partial sequence extends, so a constructive rule (greedy, random)
+never needs to look back. With forbidden edges it can walk into a dead end; this depth-first
+search then backtracks to the last choice that had an untried candidate, trying candidates in
+the order the rule ranks them. Exhausting the search proves that no feasible path exists.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from ckboo.instance import Instance
+
+# rank(current node, partial sequence, candidate nodes) -> candidates in the order to try them
+Ranker = Callable[[int, list[int], np.ndarray], np.ndarray]
+
+
+class NoFeasiblePath(Exception):
+    """The search was exhaustive: no sequence avoids the forbidden edges."""
+
+
+class SearchLimitReached(Exception):
+    """The node or time budget ran out before a feasible sequence was found."""
+
+
+def quick_infeasibility(instance: Instance) -> str | None:
+    """A cheap proof of infeasibility, or None when none is found (not a proof of feasibility)."""
+    allowed = instance.allowed
+    # every sequence lives in home's connected component of the allowed graph
+    seen = {instance.home}
+    frontier = [instance.home]
+    while frontier:
+        i = frontier.pop()
+        for j in np.flatnonzero(allowed[i]):
+            if int(j) not in seen:
+                seen.add(int(j))
+                frontier.append(int(j))
+    if len(seen) - 1 < instance.n_beams:
+        return (f"only {len(seen) - 1} beam nodes are reachable from home over allowed edges, "
+                f"n_beams = {instance.n_beams}")
+    if instance.return_home and instance.n_beams >= 2 and allowed[instance.home].sum() < 2:
+        return "home has fewer than two allowed edges, so no tour can leave and return"
+    return None
+
+
+def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 200_000,
+                   deadline: float | None = None) -> list[int]:
+    """Depth-first construction; the first feasible sequence in ``rank`` order is returned."""
+    reason = quick_infeasibility(instance)
+    if reason:
+        raise NoFeasiblePath(reason)
+    allowed, home, n_beams = instance.allowed, instance.home, instance.n_beams
+    visited = np.zeros(instance.n_nodes, dtype=bool)
+    visited[home] = True
+    partial: list[int] = []
+
+    def children() -> Iterator[int]:
+        cur = partial[-1] if partial else home
+        mask = allowed[cur] & ~visited
+        if instance.return_home and len(partial) == n_beams - 1:
+            mask &= allowed[home]
+        cand = np.flatnonzero(mask)
+        return iter(rank(cur, partial, cand).tolist()) if cand.size else iter(())
+
+    stack = [children()]
+    expansions = 0
+    while stack:
+        nxt = next(stack[-1], None)
+        if nxt is None:
+            stack.pop()
+            if partial:
+                visited[partial.pop()] = False
+            continue
+        expansions += 1
+        if expansions > max_expansions or (
+                deadline is not None and expansions % 256 == 0 and time.perf_counter() > deadline):
+            raise SearchLimitReached(f"no feasible sequence found in {expansions - 1} expansions")
+        partial.append(int(nxt))
+        visited[nxt] = True
+        if len(partial) == n_beams:
+            return partial
+        stack.append(children())
+    raise NoFeasiblePath("exhaustive search found no sequence that avoids the forbidden edges")

@@ -1,0 +1,71 @@
+"""Greedy nearest-n heuristic (paper 4.2).
+
+From home, the n nearest feasible unvisited beams are the candidates for the next step; each is
+scored by what choosing it adds to the objective (leg distance + its dose term + its spread
+against the beams chosen so far, + the return leg on the last step) and the cheapest is
+appended. n = 10 by default: mean validation objective 10.44, against 15.24 for n = 3, 11.76
+for n = 5 and 10.24 when every node is a candidate (``scripts/bench_baselines.py
+--tune-heuristic``); 10 keeps the paper's nearest-n character within 2 % of the unrestricted
+greedy. With forbidden edges
+the remaining candidates follow, ranked by the same score, so a dead end backtracks.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ckboo.instance import Instance
+from ckboo.registry import Solver, register
+from ckboo.solution import Solution, make_solution
+from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
+
+DEFAULT_N_NEAREST = 10
+
+
+def step_costs(instance: Instance, cur: int, partial: list[int], cand: np.ndarray) -> np.ndarray:
+    """Objective added by appending each candidate after ``partial`` (current node ``cur``)."""
+    cost = instance.dist[cur, cand] + instance.beam_score[cand]
+    if partial:
+        cost = cost + instance.spread[np.ix_(cand, partial)].sum(axis=1)
+    if instance.return_home and len(partial) == instance.n_beams - 1:
+        cost = cost + instance.dist[cand, instance.home]
+    return cost
+
+
+@register
+class NearestNHeuristic(Solver):
+    name = "heuristic"
+
+    def __init__(self, n_nearest: int = DEFAULT_N_NEAREST) -> None:
+        if n_nearest < 1:
+            raise ValueError(f"heuristic: n_nearest must be >= 1, got {n_nearest}")
+        self.n_nearest = n_nearest
+
+    def rank(self, instance: Instance, cur: int, partial: list[int], cand: np.ndarray
+             ) -> np.ndarray:
+        near = np.argsort(instance.dist[cur, cand], kind="stable")
+        head, tail = cand[near[: self.n_nearest]], cand[near[self.n_nearest:]]
+        order_head = head[np.argsort(step_costs(instance, cur, partial, head), kind="stable")]
+        if tail.size == 0:
+            return order_head
+        order_tail = tail[np.argsort(step_costs(instance, cur, partial, tail), kind="stable")]
+        return np.concatenate([order_head, order_tail])
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        t0 = time.perf_counter()
+        try:
+            seq = build_sequence(instance, lambda c, p, cand: self.rank(instance, c, p, cand),
+                                 deadline=t0 + time_limit)
+        except NoFeasiblePath as exc:
+            return make_solution(instance, self.name, None, status="infeasible",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc)})
+        except SearchLimitReached as exc:
+            return make_solution(instance, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc)})
+        return make_solution(instance, self.name, seq, status="feasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed,
+                             extras={"n_nearest": self.n_nearest})

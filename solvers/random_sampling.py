@@ -1,0 +1,65 @@
+"""Random sampling baseline (paper 4.2): 50 random feasible trajectories, keep the best.
+
+Without forbidden edges each trajectory is a uniform draw over ordered sequences of n_beams
+distinct beams; with them, each step picks uniformly among the feasible next beams (and
+backtracks from dead ends). The worst and mean objectives of the samples
+are reported too (the band of the paper's Figure 4).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ckboo.instance import Instance
+from ckboo.objective import evaluate
+from ckboo.registry import Solver, register
+from ckboo.solution import Solution, make_solution
+from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
+
+
+@register
+class RandomSampling(Solver):
+    name = "random"
+
+    def __init__(self, n_samples: int = 50) -> None:
+        if n_samples < 1:
+            raise ValueError(f"random: n_samples must be >= 1, got {n_samples}")
+        self.n_samples = n_samples
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        t0 = time.perf_counter()
+        deadline = t0 + time_limit
+        rng = np.random.default_rng(seed)
+
+        def rank(_cur: int, _partial: list[int], cand: np.ndarray) -> np.ndarray:
+            return rng.permutation(cand)
+
+        def draw() -> list[int]:
+            if not instance.forbidden:  # every ordered sequence is feasible: draw one directly
+                return rng.choice(instance.beam_nodes, instance.n_beams, replace=False).tolist()
+            return build_sequence(instance, rank, deadline=deadline)
+
+        samples: list[tuple[float, list[int]]] = []
+        try:
+            for _ in range(self.n_samples):
+                seq = draw()
+                samples.append((evaluate(instance, seq).total, seq))
+                if time.perf_counter() > deadline:
+                    break
+        except NoFeasiblePath as exc:
+            return make_solution(instance, self.name, None, status="infeasible",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc)})
+        except SearchLimitReached as exc:
+            if not samples:
+                return make_solution(instance, self.name, None, status="unknown",
+                                     wall_time_s=time.perf_counter() - t0, seed=seed,
+                                     extras={"reason": str(exc)})
+        objs = np.array([s[0] for s in samples])
+        best = samples[int(np.argmin(objs))][1]
+        return make_solution(
+            instance, self.name, best, status="feasible", wall_time_s=time.perf_counter() - t0,
+            seed=seed, extras={"n_samples": len(samples), "best": float(objs.min()),
+                               "worst": float(objs.max()), "mean": float(objs.mean())})
