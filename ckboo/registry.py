@@ -46,7 +46,8 @@ def register(cls: type[Solver]) -> type[Solver]:
 
 
 def solver_names() -> list[str]:
-    return list(_REGISTRY)
+    """Registered names, optimizers first (in registration order), then the references."""
+    return sorted(_REGISTRY, key=lambda n: not _REGISTRY[n].optimizes)
 
 
 def make_solver(name: str, **params: Any) -> Solver:

@@ -10,9 +10,9 @@ import argparse
 
 import numpy as np
 
+import solvers  # noqa: F401
 from ckboo.generator import VALIDATION_SEED, GeneratorConfig, random_instance
 from ckboo.registry import make_solver
-import solvers  # noqa: F401
 
 
 def main() -> None:

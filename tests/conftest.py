@@ -1,0 +1,56 @@
+"""Shared fixtures: a hand-checkable 4-node instance and small random ones."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from ckboo.generator import GeneratorConfig, random_instance
+from ckboo.instance import Instance
+
+
+def tiny_dict() -> dict:
+    """home (0,0,2); beams on the unit circle at +x, +y, -x; isocenter at the origin."""
+    return {
+        "format": "ck-boo-instance/1",
+        "name": "tiny",
+        "n_beams": 2,
+        "home": 0,
+        "isocenter_mm": [0.0, 0.0, 0.0],
+        "coords_mm": [[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]],
+        "structures": {
+            "Target": {"role": "target", "weight": 1.0},
+            "A": {"role": "oar", "weight": 1.0},
+            "B": {"role": "oar", "weight": 2.0},
+        },
+        "dose": {
+            "Target": [0.0, 2.0, 4.0, 1.0],
+            "A": [0.0, 1.0, 1.0, 3.0],
+            "B": [0.0, 0.5, 2.0, 0.0],
+        },
+        "spread_K": 0.5,
+        "return_home": True,
+    }
+
+
+@pytest.fixture
+def tiny() -> Instance:
+    return Instance.from_dict(tiny_dict())
+
+
+@pytest.fixture
+def tiny_data() -> dict:
+    return copy.deepcopy(tiny_dict())
+
+
+@pytest.fixture
+def small_random() -> Instance:
+    return random_instance(7, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+
+
+def write_json(path: Path, data: dict) -> Path:
+    path.write_text(json.dumps(data), encoding="utf-8")
+    return path
