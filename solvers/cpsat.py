@@ -1,0 +1,340 @@
+"""Exact model (``cpsat``): the paper's mathematical program (appendix A.1-A.7) in OR-Tools CP-SAT.
+
+Variables: y_i = beam i selected; the tour through home and the selected beams; z_ij (i < j)
+for the product y_i y_j of the spread term, linearized as
+    z_ij >= y_i + y_j - 1 (a clause),  z_ij <= y_i,  z_ij <= y_j,
+    sum_{j != i} z_ij = (N - 1) y_i            (RLT equalities: a much stronger LP bound).
+sum_i y_i = N, and home is always in the tour.
+
+Two exact subtour eliminations (``formulation``):
+
+- ``circuit`` (default): directed arcs in CP-SAT's AddCircuit, with a self-loop literal
+  (= not y_i) for each beam so that skipped beams leave the circuit; CP-SAT separates the
+  subtour cuts itself. ``coupling`` adds x_ij + x_ji <= y_i, which tightens its LP.
+- ``lazy`` (the paper's): undirected edges with degree constraints x(delta(i)) = 2 y_i
+  (= 2 at home) and an outer loop: solve, find the subtours of the incumbent, add for each
+  subtour S not containing home and each k in S the generalized subtour elimination constraint
+  x(E(S)) <= y(S) - y_k, re-solve with the previous solution as hint, until the incumbent is
+  one tour. The paper's (A.3), x(E(S)) <= |S| - 1 over subsets S, is the TSP form; here the tour
+  has only N + 1 of the nodes, so for a set S that contains home and exactly the tour's nodes
+  (|S| = N + 1, "N" in the paper's count that includes the resting node) the tour itself has
+  |S| edges inside S and the constraint cuts off every feasible tour on S. The generalized form
+  with y(S) - y_k, over sets S without home, is valid for every selection (and no weaker: y(S) -
+  y_k <= |S| - 1), so that is what is used here.
+
+Coefficients are scaled to integers by ``scale`` (default 10^6 per objective unit) and rounded
+down, so CP-SAT's bound / scale is a valid lower bound on the true objective; the reported
+objective is always re-evaluated by the shared float evaluator. Spread coefficients above a
+known feasible objective (the warm start's) are capped there: any selection holding such a pair
+is worse than that solution already, so the optimum is unchanged.
+
+Open paths (``return_home`` false): arcs into home cost 0 (circuit); the lazy model adds a dummy
+end node joined to home by a fixed edge and to every beam at cost 0.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+from ortools.sat.python import cp_model
+
+from ckboo.instance import Instance
+from ckboo.objective import evaluate
+from ckboo.registry import Solver, register
+from ckboo.solution import Solution, make_solution
+from solvers.construct import NoFeasiblePath, SearchLimitReached
+from solvers.ils import ils_sequence
+
+DEFAULT_SCALE = 1e6
+FORMULATIONS = ("circuit", "lazy")
+
+
+class _Model:
+    """The shared part of both formulations: y, z, cardinality, dose and spread terms."""
+
+    def __init__(self, inst: Instance, scale: float, cap: float | None):
+        self.inst = inst
+        self.scale = scale
+        self.m = cp_model.CpModel()
+        self.beams = [int(b) for b in inst.beam_nodes]
+        self.y = {b: self.m.new_bool_var(f"y{b}") for b in self.beams}
+        self.m.add(sum(self.y.values()) == inst.n_beams)
+        self.obj: list = []
+        for b in self.beams:
+            self.obj.append(self.coef(inst.beam_score[b]) * self.y[b])
+        self.z: dict[tuple[int, int], cp_model.IntVar] = {}
+        N = inst.n_beams
+        if inst.spread_K > 0 and N >= 2:
+            for ai, i in enumerate(self.beams):
+                for j in self.beams[ai + 1:]:
+                    z = self.m.new_bool_var(f"z{i}_{j}")
+                    self.z[i, j] = z
+                    self.m.add_bool_or([self.y[i].Not(), self.y[j].Not(), z])
+                    self.m.add_implication(z, self.y[i])
+                    self.m.add_implication(z, self.y[j])
+                    s = float(inst.spread[i, j])
+                    if cap is not None:
+                        s = min(s, cap)
+                    self.obj.append(self.coef(s) * z)
+            for i in self.beams:
+                terms = [self.z[min(i, j), max(i, j)] for j in self.beams if j != i]
+                self.m.add(sum(terms) == (N - 1) * self.y[i])
+
+    def coef(self, v: float) -> int:
+        return int(math.floor(v * self.scale))
+
+    def distance_cost(self, i: int, j: int) -> int:
+        """Cost of arc i -> j; the leg back into home is free for open paths."""
+        if j == self.inst.home and not self.inst.return_home:
+            return 0
+        return self.coef(self.inst.dist[i, j])
+
+
+def _params(time_limit: float, workers: int, seed: int, log: bool) -> cp_model.CpSolver:
+    solver = cp_model.CpSolver()
+    p = solver.parameters
+    p.max_time_in_seconds = max(0.01, time_limit)
+    p.num_workers = workers
+    p.random_seed = seed
+    # With 2 workers the default portfolio has no LP-heavy worker; add one so that the
+    # circuit/subtour cuts and the RLT bound are used (visible in the log as cut counts).
+    p.extra_subsolvers.append("max_lp")
+    p.log_search_progress = log
+    p.log_to_stdout = False
+    return solver
+
+
+def _sequence_from_successors(inst: Instance, succ: dict[int, int]) -> list[int]:
+    seq, cur = [], succ[inst.home]
+    while cur != inst.home and len(seq) <= inst.n_nodes:
+        seq.append(cur)
+        cur = succ[cur]
+    return seq
+
+
+@register
+class CpSatSolver(Solver):
+    name = "cpsat"
+
+    def __init__(self, formulation: str = "circuit", workers: int = 2, hint: bool = True,
+                 hint_fraction: float = 0.2, coupling: bool = True,
+                 scale: float = DEFAULT_SCALE, log_path: str | Path | None = None) -> None:
+        if formulation not in FORMULATIONS:
+            raise ValueError(f"cpsat: formulation must be one of {FORMULATIONS}, got {formulation!r}")
+        if workers < 1:
+            raise ValueError(f"cpsat: workers must be >= 1, got {workers}")
+        self.formulation = formulation
+        self.workers = workers
+        self.hint = hint
+        self.hint_fraction = hint_fraction
+        self.coupling = coupling
+        self.scale = scale
+        self.log_path = Path(log_path) if log_path else None
+
+    # ------------------------------------------------------------------------------------
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        t0 = time.perf_counter()
+        deadline = t0 + time_limit
+        inst = instance
+        warm: list[int] | None = None
+        extras: dict = {"formulation": self.formulation}
+        if self.hint:
+            try:
+                warm, _ = ils_sequence(inst, time_limit=self.hint_fraction * time_limit, seed=seed)
+            except NoFeasiblePath as exc:
+                return make_solution(inst, self.name, None, status="infeasible",
+                                     wall_time_s=time.perf_counter() - t0, seed=seed,
+                                     extras={**extras, "reason": str(exc)})
+            except SearchLimitReached:
+                warm = None
+        cap = evaluate(inst, warm).total if warm is not None else None
+        extras["hint_objective"] = cap
+        log_lines: list[str] = []
+        if self.formulation == "circuit":
+            status, seq, bound = self._solve_circuit(inst, cap, warm, deadline, seed, log_lines)
+        else:
+            status, seq, bound, rounds = self._solve_lazy(inst, cap, warm, deadline, seed,
+                                                          log_lines)
+            extras["lazy_rounds"] = rounds
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            self.log_path.write_text("\n".join(log_lines) + "\n", encoding="utf-8")
+        if status == "infeasible":
+            return make_solution(inst, self.name, None, status="infeasible",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={**extras, "reason": "CP-SAT proved the model infeasible"})
+        # the warm start is a valid incumbent when CP-SAT found nothing better
+        if warm is not None and (seq is None or evaluate(inst, warm).total < evaluate(inst, seq).total):
+            seq = warm
+            if status == "optimal":  # only possible through rounding ties
+                status = "optimal" if bound is not None else "feasible"
+            elif status == "unknown":
+                status = "feasible"
+        if seq is None:
+            return make_solution(inst, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={**extras, "reason": "no solution within the time limit"})
+        obj = evaluate(inst, seq).total
+        if bound is not None:
+            bound = min(bound, obj)
+            extras["bound"] = bound
+            extras["gap"] = max(0.0, (obj - bound) / max(abs(obj), 1e-12))
+        return make_solution(inst, self.name, seq, status=status,
+                             wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
+
+    # ------------------------------------------------------------------------------------
+    def _run(self, model: cp_model.CpModel, deadline: float, seed: int, log_lines: list[str]
+             ) -> tuple[cp_model.CpSolver, int]:
+        solver = _params(deadline - time.perf_counter(), self.workers, seed,
+                         self.log_path is not None)
+        if self.log_path is not None:
+            solver.log_callback = log_lines.append
+        return solver, solver.solve(model)
+
+    def _bound(self, solver: cp_model.CpSolver, code: int) -> float | None:
+        if code in (cp_model.OPTIMAL, cp_model.FEASIBLE) or solver.best_objective_bound > -1e300:
+            return float(solver.best_objective_bound) / self.scale
+        return None
+
+    def _solve_circuit(self, inst: Instance, cap, warm, deadline, seed, log_lines):
+        mod = _Model(inst, self.scale, cap)
+        m = mod.m
+        nodes = [inst.home, *mod.beams]
+        x: dict[tuple[int, int], cp_model.IntVar] = {}
+        arcs = []
+        for i in nodes:
+            for j in nodes:
+                # open paths: the closing arc into home is fictitious, free and always allowed
+                free_return = j == inst.home and not inst.return_home
+                if i != j and (inst.allowed[i, j] or free_return):
+                    x[i, j] = m.new_bool_var(f"x{i}_{j}")
+                    arcs.append((i, j, x[i, j]))
+                    mod.obj.append(mod.distance_cost(i, j) * x[i, j])
+        for b in mod.beams:
+            arcs.append((b, b, mod.y[b].Not()))
+        m.add_circuit(arcs)
+        if self.coupling and inst.n_beams >= 2:
+            for (i, j), lit in x.items():
+                if i < j and (j, i) in x:
+                    for k in (i, j):
+                        if k != inst.home:
+                            m.add(lit + x[j, i] <= mod.y[k])
+        m.minimize(sum(mod.obj))
+        if warm is not None:
+            chosen = set(warm)
+            for b in mod.beams:
+                m.add_hint(mod.y[b], b in chosen)
+            path = [inst.home, *warm, inst.home]
+            used = set(zip(path[:-1], path[1:], strict=True))
+            for key, lit in x.items():
+                m.add_hint(lit, key in used)
+            for (i, j), z in mod.z.items():
+                m.add_hint(z, i in chosen and j in chosen)
+        solver, code = self._run(m, deadline, seed, log_lines)
+        if code == cp_model.INFEASIBLE:
+            return "infeasible", None, None
+        if code == cp_model.MODEL_INVALID:
+            raise RuntimeError(f"cpsat: invalid model: {m.validate()}")
+        bound = self._bound(solver, code)
+        if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
+            return "unknown", None, bound
+        succ = {i: j for (i, j), lit in x.items() if solver.boolean_value(lit)}
+        seq = _sequence_from_successors(inst, succ)
+        return ("optimal" if code == cp_model.OPTIMAL else "feasible"), seq, bound
+
+    def _solve_lazy(self, inst: Instance, cap, warm, deadline, seed, log_lines):
+        mod = _Model(inst, self.scale, cap)
+        m = mod.m
+        home = inst.home
+        end = inst.n_nodes  # dummy end node of open paths
+        nodes = [home, *mod.beams]
+        x: dict[tuple[int, int], cp_model.IntVar] = {}
+        for ai, i in enumerate(nodes):
+            for j in nodes[ai + 1:]:
+                if not inst.allowed[i, j]:
+                    continue
+                a, b = min(i, j), max(i, j)
+                twice = inst.return_home and inst.n_beams == 1 and home in (a, b)
+                x[a, b] = (m.new_int_var(0, 2, f"x{a}_{b}") if twice
+                           else m.new_bool_var(f"x{a}_{b}"))
+                mod.obj.append(mod.coef(inst.dist[a, b]) * x[a, b])
+        if not inst.return_home:
+            for b in mod.beams:
+                x[b, end] = m.new_bool_var(f"x{b}_end")
+            x[home, end] = m.new_constant(1)
+        incident: dict[int, list] = {}
+        for (a, b), var in x.items():
+            incident.setdefault(a, []).append(var)
+            incident.setdefault(b, []).append(var)
+        for b in mod.beams:
+            m.add(sum(incident.get(b, [])) == 2 * mod.y[b])
+        m.add(sum(incident.get(home, [])) == 2)
+        if not inst.return_home:
+            m.add(sum(incident[end]) == 2)
+        m.minimize(sum(mod.obj))
+
+        def hint_from(values: dict[tuple[int, int], int], chosen: set[int]) -> None:
+            m.clear_hints()
+            for b in mod.beams:
+                m.add_hint(mod.y[b], b in chosen)
+            for key, var in x.items():
+                if key != (home, end):
+                    m.add_hint(var, values.get(key, 0))
+            for (i, j), z in mod.z.items():
+                m.add_hint(z, i in chosen and j in chosen)
+
+        if warm is not None:
+            path = [home, *warm, home if inst.return_home else end]
+            vals: dict[tuple[int, int], int] = {}
+            for a, b in zip(path[:-1], path[1:], strict=True):
+                key = (min(a, b), max(a, b))
+                vals[key] = vals.get(key, 0) + 1
+            hint_from(vals, set(warm))
+        rounds = 0
+        bound = None
+        while True:
+            rounds += 1
+            if time.perf_counter() >= deadline:
+                return "unknown", None, bound, rounds
+            solver, code = self._run(m, deadline, seed, log_lines)
+            if code == cp_model.INFEASIBLE:
+                return "infeasible", None, None, rounds
+            if code == cp_model.MODEL_INVALID:
+                raise RuntimeError(f"cpsat: invalid model: {m.validate()}")
+            bound = self._bound(solver, code)
+            if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
+                return "unknown", None, bound, rounds
+            vals = {k: int(solver.value(v)) for k, v in x.items()}
+            g = nx.MultiGraph()
+            for (a, b), v in vals.items():
+                for _ in range(v):
+                    g.add_edge(a, b)
+            subtours = [c for c in nx.connected_components(g) if home not in c]
+            if not subtours:
+                walk = self._walk(inst, g, end)
+                status = "optimal" if code == cp_model.OPTIMAL else "feasible"
+                return status, walk, bound, rounds
+            for S in subtours:
+                inside = [v for (a, b), v in x.items() if a in S and b in S]
+                for k in S:
+                    m.add(sum(inside) <= sum(mod.y[i] for i in S) - mod.y[k])
+            hint_from(vals, {b for b in mod.beams if solver.boolean_value(mod.y[b])})
+
+    @staticmethod
+    def _walk(inst: Instance, g: nx.MultiGraph, end: int) -> list[int]:
+        """The beam order of the single tour in g, starting from home."""
+        home = inst.home
+        seq: list[int] = []
+        prev, cur = None, home
+        while True:
+            nbrs = [v for v in g.neighbors(cur) if v != prev or g.number_of_edges(cur, v) > 1]
+            nxt = next((v for v in nbrs if v not in seq and v != home and v != end), None)
+            if nxt is None:
+                break
+            seq.append(nxt)
+            prev, cur = cur, nxt
+        return seq

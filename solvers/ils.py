@@ -1,0 +1,317 @@
+"""Iterated local search (``ils``): the strongest classical heuristic of the suite.
+
+1. Greedy construction by cheapest insertion: repeatedly add the unselected beam whose dose
+   term + spread against the chosen beams + cheapest insertion into the current tour is least.
+2. Best-improvement local search over three neighbourhoods, all evaluated with numpy at once:
+   - exchange: remove a selected beam and insert an unselected one (or the same one: a
+     relocation) at its best position; spread sums are kept per node and updated in O(n);
+   - 2-opt on the order;
+   - or-opt: move a segment of 2 or 3 consecutive beams elsewhere, possibly reversed.
+3. Perturbation by a few random exchanges, then local search again; the best tour is kept and
+   each kick starts from it. Stops at the time limit or after ``max_stall`` kicks that did not
+   improve the best (then the result depends on the seed only, not on the machine's speed).
+
+Forbidden edges are infinite entries of the distance matrix, so no move that uses one is ever
+accepted. When the instance does not return home, a dummy end node at distance 0 from every
+node closes the tour, so that the same cycle moves serve open paths.
+
+:func:`polish` runs steps 2-3 on any given sequence: the ``heuristic-ls`` and ``dqn-search``
+solvers use it, and ``cpsat`` uses :func:`ils_sequence` for its warm start.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from ckboo.instance import Instance
+from ckboo.registry import Solver, register
+from ckboo.solution import Solution, make_solution
+from solvers.construct import NoFeasiblePath, SearchLimitReached
+
+EPS = 1e-12
+DEFAULT_MAX_STALL = 300
+
+
+class TourState:
+    """A current sequence with its objective maintained incrementally under the moves."""
+
+    def __init__(self, instance: Instance, sequence: Sequence[int]):
+        inst = instance
+        n = inst.n_nodes
+        self.inst = inst
+        D = np.full((n + 1, n + 1), np.inf)
+        D[:n, :n] = np.where(inst.allowed, inst.dist, np.inf)
+        np.fill_diagonal(D, 0.0)
+        D[n, :] = D[:, n] = 0.0  # the dummy end node of open paths
+        self.D = D
+        self.end = inst.home if inst.return_home else n
+        self.f = inst.beam_score
+        self.S = inst.spread
+        self.beams = inst.beam_nodes
+        self.set_sequence(sequence)
+
+    # ----- state --------------------------------------------------------------------------
+    def set_sequence(self, sequence: Sequence[int]) -> None:
+        self.seq = [int(v) for v in sequence]
+        self.selected = np.zeros(self.inst.n_nodes, dtype=bool)
+        self.selected[self.seq] = True
+        self.ssum = self.S[:, self.seq].sum(axis=1) if self.seq else np.zeros(self.inst.n_nodes)
+        self.cost = self.full_cost()
+
+    def full_cost(self) -> float:
+        t = self.tour()
+        seq = np.asarray(self.seq, dtype=np.int64)
+        spread = float(np.triu(self.S[np.ix_(seq, seq)], k=1).sum()) if seq.size else 0.0
+        return float(self.D[t[:-1], t[1:]].sum()) + float(self.f[seq].sum()) + spread
+
+    def tour(self) -> np.ndarray:
+        return np.array([self.inst.home, *self.seq, self.end], dtype=np.int64)
+
+    def unselected(self) -> np.ndarray:
+        return self.beams[~self.selected[self.beams]]
+
+    def _replace(self, p: int, x: int) -> None:
+        """Sequence index p now holds x (a node that was unselected)."""
+        s = self.seq[p]
+        self.seq[p] = x
+        self.selected[s], self.selected[x] = False, True
+        self.ssum = self.ssum + self.S[:, x] - self.S[:, s]
+
+    # ----- move 1: exchange / relocation --------------------------------------------------
+    def best_exchange(self) -> tuple[float, tuple]:
+        D, t = self.D, self.tour()
+        N = len(self.seq)
+        a, s, b = t[:-2], t[1:-1], t[2:]
+        with np.errstate(invalid="ignore"):
+            r = D[a, s] + D[s, b] - D[a, b]  # tour saving of removing position p (-inf: bridge)
+        ea, eb = t[:-1], t[1:]
+        base = D[ea, eb]
+        best = (0.0, ("none",))
+        X = self.unselected()
+        p_idx = np.arange(1, N + 1)
+        if X.size:
+            ins = D[np.ix_(X, ea)] + D[np.ix_(X, eb)] - base  # M x (N+1)
+            k3 = np.argsort(ins, axis=1, kind="stable")[:, :3]
+            v3 = np.take_along_axis(ins, k3, axis=1)
+            bad = (k3[:, :, None] == p_idx - 1) | (k3[:, :, None] == p_idx)  # M x 3 x N
+            v3m = np.where(bad, np.inf, v3[:, :, None])
+            j = np.argmin(v3m, axis=1)  # M x N: which of the three smallest is allowed
+            other = np.take_along_axis(v3m, j[:, None, :], axis=1)[:, 0, :]
+            other_k = np.take_along_axis(np.broadcast_to(k3[:, :, None], v3m.shape),
+                                         j[:, None, :], axis=1)[:, 0, :]
+            bridge = D[np.ix_(X, a)] + D[np.ix_(X, b)] - (D[a, s] + D[s, b])[None, :]
+            tour_other = -r[None, :] + other
+            use_bridge = bridge <= tour_other
+            tour_delta = np.where(use_bridge, bridge, tour_other)
+            ds = (self.f[X][:, None] - self.f[s][None, :] + self.ssum[X][:, None]
+                  - self.S[np.ix_(X, s)] - self.ssum[s][None, :])
+            delta = tour_delta + ds
+            m, p = np.unravel_index(int(np.argmin(delta)), delta.shape)
+            if delta[m, p] < best[0] - EPS:
+                k = -1 if use_bridge[m, p] else int(other_k[m, p])
+                best = (float(delta[m, p]), ("exchange", int(p), int(X[m]), k))
+        # relocation of each selected beam to its best other edge
+        insS = D[np.ix_(s, ea)] + D[np.ix_(s, eb)] - base  # N x (N+1)
+        rows = np.arange(N)
+        insS[rows, rows] = np.inf
+        insS[rows, rows + 1] = np.inf
+        kk = np.argmin(insS, axis=1)
+        reloc = -r + insS[rows, kk]
+        p = int(np.argmin(reloc))
+        if reloc[p] < best[0] - EPS:
+            best = (float(reloc[p]), ("relocate", p, int(s[p]), int(kk[p])))
+        return best
+
+    def _apply_exchange(self, p: int, x: int, k: int) -> None:
+        if k < 0:
+            self._replace(p, x)
+            return
+        s = self.seq[p]
+        if x != s:
+            self._replace(p, x)
+        self.seq.pop(p)
+        self.seq.insert(k if k < p else k - 1, x)
+
+    # ----- move 2: 2-opt ------------------------------------------------------------------
+    def best_two_opt(self) -> tuple[float, tuple]:
+        D, t = self.D, self.tour()
+        m = t.size - 1  # edges 0..m-1
+        i = np.arange(m)[:, None]
+        j = np.arange(m)[None, :]
+        with np.errstate(invalid="ignore"):
+            delta = D[t[i], t[j]] + D[t[i + 1], t[j + 1]] - D[t[i], t[i + 1]] - D[t[j], t[j + 1]]
+        delta = np.where(j > i + 1, delta, np.inf)
+        delta = np.where(np.isnan(delta), np.inf, delta)
+        a, b = np.unravel_index(int(np.argmin(delta)), delta.shape)
+        if delta[a, b] < -EPS:
+            return float(delta[a, b]), ("2opt", int(a), int(b))
+        return 0.0, ("none",)
+
+    # ----- move 3: or-opt of segments of 2 and 3 ------------------------------------------
+    def best_or_opt(self) -> tuple[float, tuple]:
+        D, t = self.D, self.tour()
+        N = len(self.seq)
+        ea, eb = t[:-1], t[1:]
+        base = D[ea, eb]
+        best = (0.0, ("none",))
+        k = np.arange(N + 1)
+        for L in (2, 3):
+            for i in range(1, N - L + 2):
+                first, last = t[i], t[i + L - 1]
+                a, b = t[i - 1], t[i + L]
+                r = D[a, first] + D[last, b] - D[a, b]
+                if not np.isfinite(r):
+                    continue
+                fwd = D[ea, first] + D[last, eb] - base
+                rev = D[ea, last] + D[first, eb] - base
+                touching = (k >= i - 1) & (k <= i + L - 1)
+                fwd = np.where(touching, np.inf, fwd)
+                rev = np.where(touching, np.inf, rev)
+                for vals, reverse in ((fwd, False), (rev, True)):
+                    kk = int(np.argmin(vals))
+                    d = vals[kk] - r
+                    if d < best[0] - EPS:
+                        best = (float(d), ("oropt", i, L, kk, reverse))
+        return best
+
+    def _apply(self, move: tuple, delta: float) -> None:
+        kind = move[0]
+        if kind in ("exchange", "relocate"):
+            _, p, x, k = move
+            self._apply_exchange(p, x, k)
+        elif kind == "2opt":
+            _, a, b = move
+            self.seq[a:b] = self.seq[a:b][::-1]
+        elif kind == "oropt":
+            _, i, L, k, reverse = move
+            seg = self.seq[i - 1:i - 1 + L]
+            if reverse:
+                seg = seg[::-1]
+            rest = self.seq[:i - 1] + self.seq[i - 1 + L:]
+            pos = k if k < i - 1 else k - L
+            self.seq = rest[:pos] + seg + rest[pos:]
+        self.cost += delta
+
+    def descend(self, deadline: float | None = None) -> int:
+        """Best improvement until no move improves; returns the number of moves made."""
+        moves = 0
+        while deadline is None or time.perf_counter() < deadline:
+            cands = [self.best_exchange(), self.best_two_opt(), self.best_or_opt()]
+            delta, move = min(cands, key=lambda c: c[0])
+            if move[0] == "none" or delta >= -EPS:
+                break
+            self._apply(move, delta)
+            moves += 1
+        return moves
+
+    def kick(self, rng: np.random.Generator, n_swaps: int) -> None:
+        """Replace a few random beams by random unselected ones, in place where feasible."""
+        for _ in range(n_swaps):
+            X = self.unselected()
+            if X.size == 0:
+                p, q = rng.choice(len(self.seq), 2, replace=False)
+                self.seq[p], self.seq[q] = self.seq[q], self.seq[p]
+                continue
+            for _try in range(10):
+                p, x = int(rng.integers(len(self.seq))), int(rng.choice(X))
+                t = self.tour()
+                if np.isfinite(self.D[t[p], x] + self.D[x, t[p + 2]]):
+                    self._replace(p, x)
+                    break
+        self.cost = self.full_cost()
+
+
+def cheapest_insertion(instance: Instance) -> list[int] | None:
+    """Greedy construction; None when it walks into a forbidden-edge dead end."""
+    st = TourState(instance, [])
+    D = st.D
+    for _ in range(instance.n_beams):
+        t = st.tour()
+        ea, eb = t[:-1], t[1:]
+        X = st.unselected()
+        ins = D[np.ix_(X, ea)] + D[np.ix_(X, eb)] - D[ea, eb]
+        k = np.argmin(ins, axis=1)
+        cost = ins[np.arange(X.size), k] + st.f[X] + st.ssum[X]
+        m = int(np.argmin(cost))
+        if not np.isfinite(cost[m]):
+            return None
+        x = int(X[m])
+        st.seq.insert(int(k[m]), x)
+        st.selected[x] = True
+        st.ssum = st.ssum + st.S[:, x]
+    return st.seq
+
+
+def _feasible_start(instance: Instance) -> list[int]:
+    seq = cheapest_insertion(instance)
+    if seq is None:  # forbidden edges: fall back on the backtracking greedy
+        from solvers.heuristic import NearestNHeuristic
+
+        sol = NearestNHeuristic().solve(instance, time_limit=10.0, seed=0)
+        if sol.sequence is None:
+            exc = NoFeasiblePath if sol.status == "infeasible" else SearchLimitReached
+            raise exc(sol.extras.get("reason", sol.status))
+        seq = list(sol.sequence)
+    return seq
+
+
+def polish(instance: Instance, sequence: Sequence[int], *, time_limit: float = 10.0, seed: int = 0,
+           max_stall: int = DEFAULT_MAX_STALL, kicks: bool = True) -> tuple[list[int], dict]:
+    """Local search (and, with ``kicks``, iterated local search) from ``sequence``."""
+    t0 = time.perf_counter()
+    deadline = t0 + time_limit
+    rng = np.random.default_rng(seed)
+    st = TourState(instance, sequence)
+    start_cost = st.cost
+    st.descend(deadline)
+    best_seq, best_cost = list(st.seq), st.cost
+    n_kicks = stall = 0
+    while kicks and stall < max_stall and time.perf_counter() < deadline:
+        st.kick(rng, int(rng.integers(2, 5)))
+        st.descend(deadline)
+        n_kicks += 1
+        if st.cost < best_cost - 1e-9:
+            best_seq, best_cost, stall = list(st.seq), st.cost, 0
+        else:
+            stall += 1
+            st.set_sequence(best_seq)
+    stats = {"start_objective": start_cost, "kicks": n_kicks,
+             "stopped_by": "stall" if stall >= max_stall else ("time" if kicks else "descent"),
+             "time_s": time.perf_counter() - t0}
+    return best_seq, stats
+
+
+def ils_sequence(instance: Instance, *, time_limit: float, seed: int,
+                 max_stall: int = DEFAULT_MAX_STALL) -> tuple[list[int], dict]:
+    t0 = time.perf_counter()
+    start = _feasible_start(instance)
+    seq, stats = polish(instance, start, time_limit=max(0.0, time_limit - (time.perf_counter() - t0)),
+                        seed=seed, max_stall=max_stall)
+    return seq, stats
+
+
+@register
+class IteratedLocalSearch(Solver):
+    name = "ils"
+
+    def __init__(self, max_stall: int = DEFAULT_MAX_STALL) -> None:
+        self.max_stall = max_stall
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        t0 = time.perf_counter()
+        try:
+            seq, stats = ils_sequence(instance, time_limit=time_limit, seed=seed,
+                                      max_stall=self.max_stall)
+        except NoFeasiblePath as exc:
+            return make_solution(instance, self.name, None, status="infeasible",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc)})
+        except SearchLimitReached as exc:
+            return make_solution(instance, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc)})
+        return make_solution(instance, self.name, seq, status="feasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed, extras=stats)

@@ -1,0 +1,129 @@
+"""CP-SAT against independent exhaustive enumeration and a Held-Karp TSP."""
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+import solvers  # noqa: F401
+from ckboo.generator import GeneratorConfig, random_instance
+from ckboo.instance import Instance
+from ckboo.objective import evaluate
+from ckboo.registry import make_solver
+
+TOL = 1e-4  # coefficients are floored at 1e-6 per unit: <= ~30 terms here
+
+
+def brute_force(inst: Instance) -> float:
+    """Min over all subsets of dose + spread + the best order (all permutations, vectorized)."""
+    n = inst.n_nodes
+    D = np.where(inst.allowed, inst.dist, np.inf)
+    best = np.inf
+    N = inst.n_beams
+    for subset in itertools.combinations(inst.beam_nodes.tolist(), N):
+        sub = np.array(subset)
+        fixed = inst.beam_score[sub].sum() + np.triu(inst.spread[np.ix_(sub, sub)], 1).sum()
+        if fixed >= best:
+            continue
+        P = np.array(list(itertools.permutations(subset)))
+        cost = D[inst.home, P[:, 0]] + D[P[:, :-1], P[:, 1:]].sum(axis=1)
+        if inst.return_home:
+            cost = cost + D[P[:, -1], inst.home]
+        best = min(best, fixed + cost.min())
+    assert n > 0
+    return best
+
+
+def held_karp(inst: Instance) -> float:
+    """Shortest tour from home through all beams (and back when return_home), by DP."""
+    beams = inst.beam_nodes.tolist()
+    m = len(beams)
+    d = inst.dist
+    dp = {(1 << k, k): d[inst.home, beams[k]] for k in range(m)}
+    for size in range(2, m + 1):
+        for combo in itertools.combinations(range(m), size):
+            mask = sum(1 << k for k in combo)
+            for k in combo:
+                prev = mask & ~(1 << k)
+                dp[mask, k] = min(dp[prev, j] + d[beams[j], beams[k]] for j in combo if j != k)
+    full = (1 << m) - 1
+    back = [d[beams[k], inst.home] if inst.return_home else 0.0 for k in range(m)]
+    return min(dp[full, k] + back[k] for k in range(m))
+
+
+def _forbid(inst: Instance, frac: float, seed: int) -> Instance:
+    rng = np.random.default_rng(seed)
+    edges = [list(e) for e in itertools.combinations(range(inst.n_nodes), 2) if rng.random() < frac]
+    return inst.with_changes(forbidden=edges)
+
+
+CASES = [
+    # (seed, beam nodes, N, K, forbidden fraction, return_home)
+    (1, 10, 4, 0.002, 0.0, True),
+    (2, 12, 5, 0.0, 0.0, True),
+    (3, 11, 5, 0.02, 0.0, False),
+    (4, 12, 6, 0.002, 0.3, True),
+    (5, 13, 4, 0.05, 0.4, False),
+    (6, 13, 6, 0.0, 0.2, True),
+]
+
+
+def _case(seed, nodes, N, K, frac, ret) -> Instance:
+    inst = random_instance(seed, GeneratorConfig(n_beam_nodes=nodes, n_beams=N, spread_K=K,
+                                                 return_home=ret))
+    return _forbid(inst, frac, seed) if frac else inst
+
+
+@pytest.mark.parametrize("case", CASES, ids=[f"seed{c[0]}-n{c[1]}-N{c[2]}-K{c[3]}-f{c[4]}-r{c[5]}"
+                                             for c in CASES])
+@pytest.mark.parametrize("formulation", ["circuit", "lazy"])
+def test_optimal_equals_enumeration(case, formulation):
+    inst = _case(*case)
+    opt = brute_force(inst)
+    s = make_solver("cpsat", formulation=formulation, hint=formulation == "lazy").solve(
+        inst, time_limit=60, seed=0)
+    assert s.status == "optimal"
+    assert s.objective == pytest.approx(opt, abs=TOL)
+    assert evaluate(inst, s.sequence).feasible
+    assert s.extras["bound"] <= s.objective + 1e-12
+    assert s.extras["bound"] >= opt - TOL and s.extras["gap"] < 1e-4
+
+
+def test_k0_all_beams_is_the_tsp_optimum():
+    inst = random_instance(8, GeneratorConfig(n_beam_nodes=10, n_beams=10, spread_K=0.0))
+    zero = {k: (list(v) if k == "Target" else [0.0] * inst.n_nodes)
+            for k, v in inst.to_dict()["dose"].items()}
+    inst = inst.with_changes(dose=zero)
+    tsp = held_karp(inst)
+    for formulation in ("circuit", "lazy"):
+        s = make_solver("cpsat", formulation=formulation, hint=False).solve(inst, time_limit=60,
+                                                                             seed=0)
+        assert s.status == "optimal" and s.objective == pytest.approx(tsp, abs=TOL)
+
+
+def test_infeasible_is_reported():
+    inst = random_instance(9, GeneratorConfig(n_beam_nodes=6, n_beams=3))
+    edges = [[a, b] for a, b in itertools.combinations(range(1, 7), 2)]  # beams never adjacent
+    inst = inst.with_changes(forbidden=edges)
+    for formulation in ("circuit", "lazy"):
+        for hint in (True, False):
+            s = make_solver("cpsat", formulation=formulation, hint=hint).solve(
+                inst, time_limit=10, seed=0)
+            assert s.status == "infeasible" and s.sequence is None
+
+
+def test_time_limit_honored_and_bound_below_objective():
+    inst = random_instance(10)  # 100 nodes, N = 25: far from provable in 3 s
+    for formulation in ("circuit", "lazy"):
+        t0 = time.perf_counter()
+        s = make_solver("cpsat", formulation=formulation).solve(inst, time_limit=3.0, seed=0)
+        wall = time.perf_counter() - t0
+        assert wall <= 3.3, f"{formulation} took {wall:.2f} s for a 3 s limit"
+        assert s.status == "feasible" and evaluate(inst, s.sequence).feasible
+        assert s.extras["bound"] <= s.objective and 0 < s.extras["gap"] < 1
+
+
+def test_solver_parameters_are_checked():
+    with pytest.raises(ValueError, match="formulation"):
+        make_solver("cpsat", formulation="mtz")
