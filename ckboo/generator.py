@@ -12,15 +12,15 @@ Per-beam structure doses come from a :class:`DoseSource` and are then augmented 
 paper: white Gaussian noise of zero mean and squared coefficient of variation 0.25 (standard
 deviation = 0.5 x value), clipped at 5 % of the clean value so that doses stay positive.
 
-Until the phantom patients exist, :class:`ParametricDoseSource` is the documented stand-in: a
-random lung-patient layout per instance (tumour side, organ directions) and, per beam, a mean
-organ dose that is high when the beam enters through the organ and lower when it exits through
-it, over a small floor for scatter; the target dose falls with the depth of the tumour along the
-beam (water-equivalent attenuation 0.0045/mm, the 6 MV effective coefficient).
+The default source, :class:`PatientFeatureSource`, is the paper's: each node's clean doses are
+the per-structure features of one beam drawn at random from the pooled beams of the three
+phantom patients (``instances/patients``). :class:`ParametricDoseSource` is a geometric
+stand-in (a random lung layout per instance; an organ's dose is high when the beam enters
+through it, lower when it exits through it) kept for generalization tests.
 
 Default spread constant K = 0.002: on 100-node sphere instances with N = 25 it makes the three
-terms of the greedy heuristic's solution the same order (distance 4.7, dose 2.8, spread 3.0 on
-average over 30 validation instances; K = 0.01 would make spread 11 against distance 5.6).
+terms of the greedy heuristic's solution the same order (distance 5.0, dose 4.5, spread 3.0 on
+average over 20 validation instances; K = 0.01 would make spread 12 against distance 5.5).
 ``scripts/calibrate_k.py`` prints the table.
 """
 
@@ -35,7 +35,8 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from ckboo.instance import FORMAT, Instance, save_instance
+from ckboo.instance import FORMAT, Instance, load_instance, save_instance
+from ckboo.paths import PATIENTS_DIR
 
 DEFAULT_K = 0.002
 CV2 = 0.25
@@ -106,6 +107,49 @@ class ParametricDoseSource:
         return doses
 
 
+@dataclass(frozen=True)
+class PatientFeatureSource:
+    """Clean doses of each node = the features of a random beam of the phantom patients."""
+
+    pool: dict[str, np.ndarray]
+    roles: dict[str, dict[str, float | str]]
+
+    @classmethod
+    def from_dir(cls, patients_dir: Path = PATIENTS_DIR) -> PatientFeatureSource:
+        files = sorted(Path(patients_dir).glob("*.json"))
+        if not files:
+            raise FileNotFoundError(f"no patient instance files in {patients_dir}; build them with "
+                                    "'python -m ckboo.patients --write'")
+        insts = [load_instance(f) for f in files]
+        names = list(insts[0].structures)
+        for inst in insts[1:]:
+            if list(inst.structures) != names:
+                raise ValueError(f"{inst.source}: structures {list(inst.structures)} differ from "
+                                 f"{names} of {insts[0].source}")
+        pool = {k: np.concatenate([i.dose[k][i.beam_nodes] for i in insts]) for k in names}
+        roles = {k: {"role": s.role, "weight": s.weight} for k, s in insts[0].structures.items()}
+        return cls(pool=pool, roles=roles)
+
+    def structures(self) -> dict[str, dict[str, float | str]]:
+        return {k: dict(v) for k, v in self.roles.items()}
+
+    def clean_doses(self, rng: np.random.Generator, directions: np.ndarray) -> dict[str, np.ndarray]:
+        size = next(iter(self.pool.values())).size
+        idx = rng.integers(0, size, directions.shape[0])
+        return {k: v[idx] for k, v in self.pool.items()}
+
+
+_DEFAULT_SOURCE: PatientFeatureSource | None = None
+
+
+def default_source() -> PatientFeatureSource:
+    """The patients' pooled features, loaded once per process."""
+    global _DEFAULT_SOURCE
+    if _DEFAULT_SOURCE is None:
+        _DEFAULT_SOURCE = PatientFeatureSource.from_dir()
+    return _DEFAULT_SOURCE
+
+
 def _depth_to_ellipse(p: np.ndarray, d: np.ndarray, a: float, c: float) -> np.ndarray:
     """Distance from interior point p along unit directions d to the surface x^2/a^2+z^2/c^2=1."""
     qa = d[:, 0] ** 2 / a**2 + d[:, 2] ** 2 / c**2
@@ -152,7 +196,7 @@ def random_instance(seed: int, config: GeneratorConfig | None = None,
                     source: DoseSource | None = None, name: str | None = None) -> Instance:
     """One reproducible random instance; node 0 is home."""
     config = config or GeneratorConfig()
-    source = source or ParametricDoseSource()
+    source = source or default_source()
     rng = np.random.default_rng(seed)
     n = config.n_beam_nodes + 1
     if config.mode == "unit":

@@ -39,7 +39,6 @@ import time
 from pathlib import Path
 
 import networkx as nx
-import numpy as np
 from ortools.sat.python import cp_model
 
 from ckboo.instance import Instance
@@ -305,7 +304,11 @@ class CpSatSolver(Solver):
                 return "infeasible", None, None, rounds
             if code == cp_model.MODEL_INVALID:
                 raise RuntimeError(f"cpsat: invalid model: {m.validate()}")
-            bound = self._bound(solver, code)
+            # every round solves a relaxation of the final model: each bound is valid, and a
+            # round cut short by the time limit may prove less than an earlier one did
+            b = self._bound(solver, code)
+            if b is not None:
+                bound = b if bound is None else max(bound, b)
             if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
                 return "unknown", None, bound, rounds
             vals = {k: int(solver.value(v)) for k, v in x.items()}

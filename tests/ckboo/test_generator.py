@@ -73,3 +73,29 @@ def test_bad_config_is_named():
         GeneratorConfig(n_beam_nodes=5, n_beams=6)
     with pytest.raises(ValueError, match="instance set"):
         next(instance_set("train"))
+
+
+def test_committed_sets_regenerate_bit_identically():
+    from ckboo.paths import INSTANCES_DIR
+
+    for which, prefix in (("validation", "val"), ("test", "test")):
+        files = sorted((INSTANCES_DIR / which).glob("*.json"))
+        assert len(files) == 100
+        for inst in instance_set(which, size=100):
+            if inst.name in (f"{prefix}-000", f"{prefix}-057", f"{prefix}-099"):
+                assert load_instance(INSTANCES_DIR / which / f"{inst.name}.json").to_dict() == \
+                    inst.to_dict()
+
+
+def test_patient_source_pools_the_three_patients():
+    from ckboo.generator import ParametricDoseSource, PatientFeatureSource
+
+    src = PatientFeatureSource.from_dir()
+    assert next(iter(src.pool.values())).size == 100 + 91 + 104
+    inst = random_instance(1)
+    assert set(inst.structures) == set(src.pool)
+    assert inst.extra["generator"]["source"] == "PatientFeatureSource"
+    other = random_instance(1, source=ParametricDoseSource())
+    assert other.extra["generator"]["source"] == "ParametricDoseSource"
+    with pytest.raises(FileNotFoundError, match="no patient instance files"):
+        PatientFeatureSource.from_dir("/nonexistent")

@@ -28,7 +28,8 @@ def _run(args, capsys):
 
 def test_cli_writes_recomputable_table1(inst_dir, tmp_path, capsys):
     out = tmp_path / "res"
-    code, stdout, _ = _run(["--instances", str(inst_dir), "--out", str(out)], capsys)
+    code, stdout, _ = _run(["--instances", str(inst_dir), "--out", str(out),
+                            "--solvers", "random,heuristic,clinical"], capsys)
     assert code == 0
     assert "Obj." in stdout and "val-002" in stdout and "Mean over 3 instances" in stdout
     df = pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""])

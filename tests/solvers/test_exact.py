@@ -121,7 +121,7 @@ def test_time_limit_honored_and_bound_below_objective():
         wall = time.perf_counter() - t0
         assert wall <= 3.3, f"{formulation} took {wall:.2f} s for a 3 s limit"
         assert s.status == "feasible" and evaluate(inst, s.sequence).feasible
-        assert s.extras["bound"] <= s.objective and 0 < s.extras["gap"] < 1
+        assert s.extras["bound"] <= s.objective and 0 <= s.extras["gap"] <= 1
 
 
 def test_solver_parameters_are_checked():

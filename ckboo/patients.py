@@ -1,0 +1,287 @@
+"""The three phantom lung patients: phantom -> node set -> dose matrix (cached) -> instance file.
+
+| name     | tumour                                   | beam nodes | prescription |
+|----------|------------------------------------------|-----------:|-------------:|
+| patient1 | right lung, peripheral                   | 100        | 60 Gy        |
+| patient2 | left lung                                | 91         | 60 Gy        |
+| patient3 | right lung, central (heart/mediastinum)  | 104        | 50 Gy        |
+
+Regenerate the instance files (bit-identical; the dose matrices go to ``.cache/dose``)::
+
+    python -m ckboo.patients --write
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.ndimage import binary_dilation
+from tqdm import tqdm
+
+from ckboo.atomic import write_atomic
+from ckboo.dose_engine import (
+    BeamGeometry,
+    BeamModel,
+    DensityGrid,
+    DoseMatrix,
+    beam_dose,
+    project,
+    smoothed_density,
+)
+from ckboo.generator import DEFAULT_K
+from ckboo.instance import FORMAT, Instance, save_instance
+from ckboo.nodes import NodeSet, cyberknife_nodes
+from ckboo.paths import PATIENTS_DIR, REPO_ROOT
+from ckboo.phantom import Phantom, PhantomSpec, build_phantom
+
+CACHE_DIR = REPO_ROOT / ".cache" / "dose"
+ENGINE_VERSION = "pb-1"
+OARS = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
+
+# InCise MLC: 115 mm (leaf travel, u) x 100 mm (26 leaf pairs of 3.85 mm, v) at 800 mm.
+MLC_FIELD_MM = (115.0, 100.0)
+BEAMLET_MM = (5.0, 7.7)  # u: 5 mm steps of leaf travel; v: two leaves (2 x 3.85 mm)
+FIELD_MARGIN_MM = 3.0
+
+
+@dataclass(frozen=True)
+class PatientCase:
+    spec: PhantomSpec
+    n_beams_nodes: int
+    node_phase: float
+    n_beams: int = 25
+
+
+PATIENTS: dict[str, PatientCase] = {
+    "patient1": PatientCase(
+        PhantomSpec(name="patient1", tumor_center=(-88.0, 10.0, 20.0), tumor_radius_mm=15.0,
+                    prescription_gy=60.0),
+        n_beams_nodes=100, node_phase=0.0),
+    "patient2": PatientCase(
+        PhantomSpec(name="patient2", tumor_center=(92.0, -8.0, 5.0), tumor_radius_mm=17.0,
+                    prescription_gy=60.0),
+        n_beams_nodes=91, node_phase=0.7),
+    "patient3": PatientCase(
+        PhantomSpec(name="patient3", tumor_center=(-42.0, -15.0, 12.0), tumor_radius_mm=18.0,
+                    prescription_gy=50.0),
+        n_beams_nodes=104, node_phase=1.9),
+}
+
+
+@dataclass
+class PatientData:
+    name: str
+    case: PatientCase
+    phantom: Phantom
+    nodes: NodeSet
+    isocenter: np.ndarray
+    voxel_index: np.ndarray  # flat indices (C order) of the dose matrix rows: body voxels
+    dose: DoseMatrix
+    build_seconds: float = 0.0
+
+    def structure_rows(self) -> dict[str, np.ndarray]:
+        """Dose-matrix rows of each structure, one structure per voxel (priority order)."""
+        pos = np.full(self.phantom.density.size, -1, dtype=np.int64)
+        pos[self.voxel_index] = np.arange(self.voxel_index.size)
+        out = {}
+        for name, m in self.phantom.exclusive_masks().items():
+            rows = pos[np.flatnonzero(m.ravel())]
+            out[name] = rows[rows >= 0]
+        return out
+
+
+def beamlet_grid() -> np.ndarray:
+    (fu, fv), (bu, bv) = MLC_FIELD_MM, BEAMLET_MM
+    nu, nv = int(round(fu / bu)), int(round(fv / bv))
+    u_edges = -nu * bu / 2 + bu * np.arange(nu + 1)
+    v_edges = -nv * bv / 2 + bv * np.arange(nv + 1)
+    return np.array([[u_edges[i], u_edges[i + 1], v_edges[j], v_edges[j + 1]]
+                     for i in range(nu) for j in range(nv)])
+
+
+def shape_field(ptv_points: np.ndarray, source: np.ndarray, iso: np.ndarray,
+                voxel_mm: float) -> np.ndarray:
+    """The MLC beamlets that cover the PTV's beam's-eye-view projection plus the margin."""
+    grid = beamlet_grid()
+    geom = BeamGeometry(source, iso, grid)
+    _, u, v = project(ptv_points, geom)
+    res = 0.5  # mm raster on the iso plane
+    (fu, fv) = MLC_FIELD_MM
+    nu, nv = int(fu / res), int(fv / res)
+    iu = np.clip(((u + fu / 2) / res).astype(int), 0, nu - 1)
+    iv = np.clip(((v + fv / 2) / res).astype(int), 0, nv - 1)
+    raster = np.zeros((nu, nv), dtype=bool)
+    raster[iu, iv] = True
+    r = int(np.ceil((FIELD_MARGIN_MM + voxel_mm / 2) / res))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    raster = binary_dilation(raster, structure=(xx**2 + yy**2) <= r * r)
+    sat = np.pad(raster.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    keep = []
+    for k, (a0, a1, b0, b1) in enumerate(grid):
+        i0, i1 = int(round((a0 + fu / 2) / res)), int(round((a1 + fu / 2) / res))
+        j0, j1 = int(round((b0 + fv / 2) / res)), int(round((b1 + fv / 2) / res))
+        if sat[i1, j1] - sat[i0, j1] - sat[i1, j0] + sat[i0, j0] > 0:
+            keep.append(k)
+    if not keep:
+        raise ValueError("the PTV projects outside the MLC field")
+    return grid[keep]
+
+
+def _cache_key(case: PatientCase, model: BeamModel, nodes: NodeSet) -> str:
+    h = hashlib.sha256()
+    h.update(repr((ENGINE_VERSION, case, model, MLC_FIELD_MM, BEAMLET_MM,
+                   FIELD_MARGIN_MM)).encode())
+    h.update(np.ascontiguousarray(nodes.coords).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _save_dose(path: Path, dm: DoseMatrix, voxel_index: np.ndarray) -> None:
+    p, s = dm.primary, dm.scatter
+
+    def write(fh) -> None:
+        np.savez(fh, p_data=p.data, p_indices=p.indices, p_indptr=p.indptr,
+                 p_shape=np.array(p.shape), s_data=s.data, s_indices=s.indices,
+                 s_indptr=s.indptr, s_shape=np.array(s.shape), beamlet_beam=dm.beamlet_beam,
+                 beamlets=dm.beamlets, voxel_index=voxel_index)
+
+    write_atomic(path, write, binary=True)
+
+
+def _load_dose(path: Path) -> tuple[DoseMatrix, np.ndarray]:
+    z = np.load(path)
+    primary = sp.csc_matrix((z["p_data"], z["p_indices"], z["p_indptr"]),
+                            shape=tuple(z["p_shape"]))
+    scatter = sp.csc_matrix((z["s_data"], z["s_indices"], z["s_indptr"]),
+                            shape=tuple(z["s_shape"]))
+    return DoseMatrix(primary, scatter, z["beamlet_beam"], z["beamlets"]), z["voxel_index"]
+
+
+def compute_dose(phantom: Phantom, nodes: NodeSet, iso: np.ndarray, voxel_index: np.ndarray,
+                 model: BeamModel, progress: bool = True) -> DoseMatrix:
+    grid = DensityGrid(phantom.density, phantom.origin, phantom.spacing)
+    centers = phantom.voxel_centers()
+    points = centers[voxel_index]
+    local = smoothed_density(grid).ravel()[voxel_index]
+    ptv = centers[phantom.masks["Target"].ravel()]
+    beam_nodes = [i for i in range(nodes.coords.shape[0]) if i != nodes.home]
+    prim_blocks, s_rows, s_vals, s_cols, bl_beam, bl_rects = [], [], [], [], [], []
+    for b, node in enumerate(tqdm(beam_nodes, desc=f"dose {phantom.spec.name}", unit="beam",
+                                  disable=not progress, leave=False)):
+        src = nodes.coords[node]
+        rects = shape_field(ptv, src, iso, phantom.spacing)
+        prim, rows, vals = beam_dose(grid, points, local, BeamGeometry(src, iso, rects), model)
+        prim_blocks.append(prim)
+        s_rows.append(rows)
+        s_vals.append(vals)
+        s_cols.append(np.full(rows.size, b, dtype=np.int32))
+        bl_beam.append(np.full(rects.shape[0], b, dtype=np.int32))
+        bl_rects.append(rects)
+    primary = sp.hstack(prim_blocks, format="csc", dtype=np.float32)
+    scatter = sp.csc_matrix((np.concatenate(s_vals), (np.concatenate(s_rows),
+                                                      np.concatenate(s_cols))),
+                            shape=(points.shape[0], len(beam_nodes)), dtype=np.float32)
+    return DoseMatrix(primary, scatter, np.concatenate(bl_beam), np.vstack(bl_rects))
+
+
+def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
+                 progress: bool = True, use_cache: bool = True) -> PatientData:
+    if name not in PATIENTS:
+        raise KeyError(f"unknown patient {name!r}; known: {', '.join(PATIENTS)}")
+    model = model or BeamModel()
+    case = PATIENTS[name]
+    phantom = build_phantom(case.spec)
+    iso = phantom.target_centroid
+    nodes = cyberknife_nodes(iso, case.n_beams_nodes, sad_mm=model.sad_mm, phase=case.node_phase)
+    voxel_index = np.flatnonzero(phantom.masks["Body"].ravel())
+    path = cache_dir / f"{name}-{_cache_key(case, model, nodes)}.npz"
+    t0 = time.perf_counter()
+    if use_cache and path.exists():
+        dm, vi = _load_dose(path)
+        if not np.array_equal(vi, voxel_index):
+            raise ValueError(f"{path}: cached dose matrix does not match the phantom; delete it")
+    else:
+        dm = compute_dose(phantom, nodes, iso, voxel_index, model, progress)
+        if use_cache:
+            _save_dose(path, dm, voxel_index)
+    return PatientData(name, case, phantom, nodes, iso, voxel_index, dm,
+                       build_seconds=time.perf_counter() - t0)
+
+
+def beam_features(patient: PatientData) -> dict[str, np.ndarray]:
+    """Mean dose per structure of each beam at unit beamlet intensity (the paper's d_i, d_tar)."""
+    dm = patient.dose
+    rows = patient.structure_rows()
+    names = ["Target", *OARS]
+    n_vox = dm.primary.shape[0]
+    # Mt: voxels x structures, each column averages over one structure's voxels
+    Mt = np.zeros((n_vox, len(names)))
+    for k, n in enumerate(names):
+        Mt[rows[n], k] = 1.0 / rows[n].size
+    per_beamlet = dm.primary.T @ Mt  # beamlets x structures (sparse x dense: one pass)
+    per_beam = np.zeros((dm.n_beams, len(names)))
+    np.add.at(per_beam, dm.beamlet_beam, per_beamlet)
+    # mean dose of each beam with all its beamlets at 1 MU: primary summed per beam + scatter
+    means = (per_beam + dm.scatter.T @ Mt).T
+    return {n: means[k] for k, n in enumerate(names)}
+
+
+def patient_instance(patient: PatientData) -> Instance:
+    feats = beam_features(patient)
+    n = patient.nodes.coords.shape[0]
+    dose = {}
+    for k, arr in feats.items():
+        full = np.zeros(n)
+        full[[i for i in range(n) if i != patient.nodes.home]] = arr
+        dose[k] = [float(v) for v in full]
+    spec = patient.case.spec
+    data = {
+        "format": FORMAT,
+        "name": patient.name,
+        "n_beams": patient.case.n_beams,
+        "home": patient.nodes.home,
+        "isocenter_mm": [float(v) for v in patient.isocenter],
+        "coords_mm": [[float(v) for v in row] for row in patient.nodes.coords],
+        "structures": {"Target": {"role": "target", "weight": 1.0},
+                       **{o: {"role": "oar", "weight": 1.0} for o in OARS}},
+        "dose": dose,
+        "spread_K": DEFAULT_K,
+        "return_home": True,
+        "clinical_order": patient.nodes.clinical_order,
+        "patient": {"prescription_gy": spec.prescription_gy,
+                    "tumor_center_mm": list(spec.tumor_center),
+                    "tumor_radius_mm": spec.tumor_radius_mm, "ptv_margin_mm": spec.ptv_margin_mm,
+                    "engine": ENGINE_VERSION, "dose_unit": "cGy per MU per beamlet"},
+    }
+    return Instance.from_dict(data, source=patient.name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="Build the phantom patients' dose matrices and "
+                                            "instance files.")
+    p.add_argument("--patients", default="all", help="all or NAME,...")
+    p.add_argument("--write", action="store_true", help=f"write instance files to {PATIENTS_DIR}")
+    p.add_argument("--out", type=Path, default=PATIENTS_DIR)
+    p.add_argument("--no-cache", action="store_true", help="recompute the dose matrices")
+    a = p.parse_args(argv)
+    names = list(PATIENTS) if a.patients == "all" else a.patients.split(",")
+    for name in names:
+        t0 = time.perf_counter()
+        pat = load_patient(name, use_cache=not a.no_cache)
+        inst = patient_instance(pat)
+        nnz = pat.dose.primary.nnz + pat.dose.scatter.nnz
+        print(f"{name}: {inst.n_nodes - 1} beams, {pat.dose.primary.shape[1]} beamlets, "
+              f"{pat.voxel_index.size} voxels, {nnz / 1e6:.1f} M nonzeros, "
+              f"dose {pat.build_seconds:.1f} s, total {time.perf_counter() - t0:.1f} s")
+        if a.write:
+            print(f"  wrote {save_instance(inst, a.out / f'{name}.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

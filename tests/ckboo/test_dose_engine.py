@@ -1,0 +1,125 @@
+"""Physics checks of the pencil-beam engine against published 6 MV behaviour."""
+
+import numpy as np
+import pytest
+
+from ckboo.dose_engine import BeamGeometry, BeamModel, DensityGrid, DoseMatrix, beam_dose
+
+SPACING = 3.0
+
+
+def slab_grid(layers, surface_z=0.0, depth_mm=330.0, half_width=120.0) -> DensityGrid:
+    """Water-like slabs below ``surface_z`` (beam from +z); layers: [(from, to, density)] in
+    depth mm, the rest water."""
+    nx = int(2 * half_width / SPACING)
+    nz = int((depth_mm + 30) / SPACING)
+    origin = np.array([-half_width + SPACING / 2, -half_width + SPACING / 2,
+                       surface_z - depth_mm + SPACING / 2])
+    z = origin[2] + SPACING * np.arange(nz)
+    depth = surface_z - z
+    rho_z = np.where(depth >= 0, 1.0, 0.0)
+    for d0, d1, rho in layers:
+        rho_z = np.where((depth >= d0) & (depth < d1), rho, rho_z)
+    density = np.broadcast_to(rho_z, (nx, nx, nz)).copy()
+    return DensityGrid(density, origin, SPACING)
+
+
+def square_field(size_mm: float, step: float = 5.0) -> np.ndarray:
+    edges = np.arange(-size_mm / 2, size_mm / 2 + 1e-9, step)
+    return np.array([[a, a + step, b, b + step] for a in edges[:-1] for b in edges[:-1]])
+
+
+def axis_dose(grid, source_z, depths, field_mm, surface_z=0.0, model=None, rho=None):
+    model = model or BeamModel()
+    src = np.array([0.0, 0.0, source_z])
+    iso = np.array([0.0, 0.0, 0.0])
+    pts = np.stack([np.zeros_like(depths), np.zeros_like(depths), surface_z - depths], axis=1)
+    local = grid.sample(pts) if rho is None else np.full(len(depths), rho)
+    geom = BeamGeometry(src, iso, square_field(field_mm))
+    prim, rows, vals = beam_dose(grid, pts, local, geom, model)
+    dm = DoseMatrix(prim, _scatter_col(rows, vals, len(depths)), np.zeros(prim.shape[1], int),
+                    geom.beamlets)
+    return dm.dose(np.ones(prim.shape[1]))
+
+
+def _scatter_col(rows, vals, n):
+    import scipy.sparse as sp
+    # the engine's scatter is the whole aperture at 1 MU per beamlet: one column per beam
+    return sp.csc_matrix((vals, (rows, np.zeros(rows.size, dtype=int))), shape=(n, 1))
+
+
+def test_pdd_10cm_for_10x10_at_100cm_ssd_in_published_range():
+    grid = slab_grid([])
+    depths = np.arange(1.5, 301.0, 1.5)
+    d = axis_dose(grid, 1000.0, depths, 100.0)  # iso on the surface: SSD = SAD = 1000 mm
+    dmax_depth = depths[np.argmax(d)]
+    pdd10 = d[np.argmin(abs(depths - 100.0))] / d.max()
+    assert 10.0 <= dmax_depth <= 20.0  # published 6 MV d_max: 15 mm
+    assert 0.62 <= pdd10 <= 0.68  # BJR Suppl. 25: 66.7 %
+
+
+def test_exponential_falloff_past_buildup():
+    grid = slab_grid([])
+    depths = np.arange(40.0, 250.0, 6.0)
+    d = axis_dose(grid, 1000.0, depths, 100.0, model=BeamModel(scatter=()))
+    t = 1000.0 + depths
+    slope, _ = np.polyfit(depths, np.log(d * t**2), 1)  # inverse-square removed
+    assert slope == pytest.approx(-BeamModel().mu_per_mm, rel=0.05)
+
+
+def test_inverse_square_along_the_axis_through_air():
+    """A water slab moved along the axis in air: dose at 15 mm depth scales as 1 / t^2."""
+    out = []
+    for surface in (100.0, 0.0, -100.0):
+        grid = slab_grid([], surface_z=surface)
+        d = axis_dose(grid, 800.0, np.array([15.0]), 100.0, surface_z=surface,
+                      model=BeamModel(scatter=()))
+        t = 800.0 - surface + 15.0
+        out.append(d[0] * t**2)
+    assert np.ptp(out) / np.mean(out) < 0.01
+
+
+def test_reference_calibration_one_cgy_per_mu():
+    grid = slab_grid([], surface_z=15.0)  # iso at 15 mm depth, SAD 800
+    d = axis_dose(grid, 800.0, np.array([15.0]), 60.0, surface_z=15.0)
+    assert d[0] == pytest.approx(1.0, rel=0.03)
+
+
+def test_dose_beyond_lung_exceeds_dose_beyond_water():
+    depths = np.array([150.0])
+    water = axis_dose(slab_grid([]), 800.0, depths, 60.0)
+    lung = axis_dose(slab_grid([(30.0, 100.0, 0.25)]), 800.0, depths, 60.0)
+    assert lung[0] > 1.1 * water[0]
+
+
+def _penumbra(grid, rho):
+    xs = np.arange(-40.0, 40.0, 0.5)
+    pts = np.stack([xs, np.zeros_like(xs), np.full_like(xs, -50.0)], axis=1)
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(30.0))
+    prim, _, _ = beam_dose(grid, pts, np.full(xs.size, rho), geom, BeamModel(scatter=()))
+    prof = np.asarray(prim.sum(axis=1)).ravel()
+    prof /= prof.max()
+    right = xs > 0
+    x80 = np.interp(0.8, prof[right][::-1], xs[right][::-1])
+    x20 = np.interp(0.2, prof[right][::-1], xs[right][::-1])
+    return x20 - x80
+
+
+def test_lateral_profile_widens_in_lung():
+    water = _penumbra(slab_grid([]), 1.0)
+    lung = _penumbra(slab_grid([(0.0, 330.0, 0.25)]), 0.25)
+    assert 3.5 <= water <= 7.0  # 6 MV 80-20 % penumbra in water, small field: ~5 mm
+    assert lung > 1.5 * water
+
+
+def test_off_axis_scatter_is_low_but_present():
+    grid = slab_grid([])
+    xs = np.array([0.0, 60.0, 80.0, 110.0])
+    pts = np.stack([xs, np.zeros_like(xs), np.full_like(xs, -50.0)], axis=1)
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(60.0))
+    prim, rows, vals = beam_dose(grid, pts, np.ones(4), geom)
+    dm = DoseMatrix(prim, _scatter_col(rows, vals, 4), np.zeros(prim.shape[1], int), geom.beamlets)
+    d = dm.dose(np.ones(prim.shape[1]))
+    rel = d / d[0]
+    assert 0.005 < rel[1] < 0.06  # 3 cm outside the field edge
+    assert 0.0005 < rel[3] < rel[2] < rel[1]  # 8 cm outside: a few tenths of a percent
