@@ -29,8 +29,8 @@ from ckboo.treatment_time import DEFAULT_TIME_MODEL, TreatmentTimeModel
 TABLE1_COLUMNS = [
     "instance", "method", "objective", "distance_term", "dose_term", "spread_term",
     "exec_time_s", "arm_distance_mm", "treatment_time_min", "n_beams", "n_nodes_visited",
-    "sequence", "status", "seed", "bound", "gap", "time_limit_s", "instance_file", "error",
-    "extras",
+    "sequence", "status", "seed", "bound", "gap", "mu_per_fraction", "time_limit_s",
+    "instance_file", "error", "extras",
 ]
 
 
@@ -158,10 +158,51 @@ def run(items: Sequence[LoadedInstance], methods: Sequence[str], *, time_limit: 
     return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
 
 
-def write_table1(df: pd.DataFrame, out_dir: Path) -> Path:
+def write_csv(df: pd.DataFrame, path: Path) -> Path:
     # repr-exact floats so that recomputing from the CSV matches to the last bit
-    return write_text_atomic(Path(out_dir) / "table1.csv", df.to_csv(index=False,
-                                                                       float_format="%.17g"))
+    return write_text_atomic(path, df.to_csv(index=False, float_format="%.17g"))
+
+
+def write_table1(df: pd.DataFrame, out_dir: Path) -> Path:
+    return write_csv(df, Path(out_dir) / "table1.csv")
+
+
+def add_plan_quality(df: pd.DataFrame, items: Sequence[LoadedInstance], out_dir: Path, *,
+                     progress: bool = True, time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL
+                     ) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+    """FMO for every method's beams on the patient instances; fills MU and treatment time.
+
+    Returns table 2, the clinical check and the errors (one per failed patient)."""
+    from ckboo import plan_quality as pq
+
+    t2, checks, errors = [], [], []
+    for it in items:
+        if it.instance is None or not pq.is_patient(it.name, dict(it.instance.extra)):
+            continue
+        rows = df[(df["instance"] == it.name) & (df["sequence"] != "")]
+        seqs = {r["method"]: [int(v) for v in r["sequence"].split()] for _, r in rows.iterrows()}
+        if not seqs:
+            continue
+        try:
+            pp = pq.plan_patient(it.name, seqs, progress=progress)
+        except Exception as exc:  # one patient's failure must not lose the others
+            errors.append(f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}")
+            df.loc[df["instance"] == it.name, "error"] = errors[-1]
+            continue
+        for idx, r in rows.iterrows():
+            plan = pp.plans[r["method"]]
+            df.loc[idx, "mu_per_fraction"] = plan.total_mu
+            df.loc[idx, "treatment_time_min"] = time_model.minutes(
+                r["arm_distance_mm"], int(r["n_nodes_visited"]), monitor_units=plan.total_mu)
+        t2 += pq.table2_rows(pp)
+        checks += pq.check_rows(pp)
+        pq.plot_dvh(pp, Path(out_dir))
+        best = next((m for m in ("dqn", "cpsat", "ils", "heuristic", "random") if m in pp.plans),
+                    None)
+        if best is not None and "clinical" in pp.plans:
+            pq.plot_dose_wash(pp, best, Path(out_dir))
+    return (pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
+            pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), errors)
 
 
 def _cell(v: Any, fmt: str) -> str:

@@ -190,11 +190,14 @@ def compute_dose(phantom: Phantom, nodes: NodeSet, iso: np.ndarray, voxel_index:
 
 
 def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
-                 progress: bool = True, use_cache: bool = True) -> PatientData:
-    if name not in PATIENTS:
+                 progress: bool = True, use_cache: bool = True,
+                 case: PatientCase | None = None) -> PatientData:
+    """A patient with its dose matrix, from the cache or computed (and cached). ``case``
+    plans a patient outside :data:`PATIENTS` (tests use small, coarse ones)."""
+    if case is None and name not in PATIENTS:
         raise KeyError(f"unknown patient {name!r}; known: {', '.join(PATIENTS)}")
     model = model or BeamModel()
-    case = PATIENTS[name]
+    case = case or PATIENTS[name]
     phantom = build_phantom(case.spec)
     iso = phantom.target_centroid
     nodes = cyberknife_nodes(iso, case.n_beams_nodes, sad_mm=model.sad_mm, phase=case.node_phase)

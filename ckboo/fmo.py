@@ -1,0 +1,334 @@
+"""Fluence map optimization (FMO) for a set of beams, with cvxpy and Clarabel.
+
+Variables: the beamlet weights x >= 0 of the chosen beams (MU over the whole course); dose
+d = A x from the dose-influence matrix (cGy per MU -> Gy). Objective: a weighted sum of mean
+squared one-sided penalties,
+
+    target:  w_u mean((Rx - d)_+^2) + w_o mean((d - hot)_+^2)
+    OAR s:   w_s mean((d - t_s)_+^2)
+    ring:    normal tissue 1-3 cm around the PTV above 50 % of Rx (conformity)
+    + mu_weight * sum(x) / scale       (a small total-MU term),
+
+with optional hard limits (OAR maxima, target maximum). Voxels in more than one structure count
+once, for the structure of higher priority (paper 4.4). For speed the objective sees every PTV
+voxel and a deterministic, evenly strided sample of at most ``max_voxels_per_structure`` voxels
+of every other structure; every reported metric uses the full voxel set.
+
+After the solve the plan is scaled so that target D95 equals the prescription exactly (the
+paper's tables all show D95 = Rx); the scale factor is reported. When a clinical constraint then
+fails, the penalty weight of the failing structure is multiplied by ``weight_growth`` and its
+threshold lowered by 10 %, and the problem is solved again, at most ``max_rounds`` times (the
+paper's procedure).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import minimize
+
+from ckboo.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
+from ckboo.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
+from ckboo.patients import OARS, PatientData
+
+N_FRACTIONS = 5  # assumed fractionation of the paper's 60 Gy / 50 Gy lung plans
+
+
+@dataclass(frozen=True)
+class Penalty:
+    structure: str
+    kind: str  # "under" | "over"
+    threshold_gy: float
+    weight: float
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Per-patient planning protocol: penalties, hard limits and the re-planning loop."""
+
+    penalties: tuple[Penalty, ...]
+    hard_max_gy: dict[str, float] = field(default_factory=dict)
+    mu_weight: float = 1e-3
+    smooth_weight: float = 1e-2
+    max_voxels_per_structure: int = 1000
+    max_rounds: int = 4
+    weight_growth: float = 5.0
+    backend: str = "lbfgs"  # "lbfgs" (scipy L-BFGS-B) or "clarabel" (cvxpy + Clarabel)
+    max_iter: int = 1500
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("lbfgs", "clarabel"):
+            raise ValueError(f"fmo: backend must be 'lbfgs' or 'clarabel', got {self.backend!r}")
+
+
+def default_protocol(prescription_gy: float) -> Protocol:
+    """Penalty thresholds at about 80 % of the clinical limits of :data:`LUNG_SBRT_5FX`."""
+    rx = prescription_gy
+    return Protocol(penalties=(
+        Penalty("Target", "under", rx, 200.0),
+        Penalty("Target", "over", 1.35 * rx, 5.0),
+        Penalty("Ring", "over", 0.5 * rx, 10.0),
+        Penalty("Spinal Cord", "over", 24.0, 5.0),
+        Penalty("Esophagus", "over", 28.0, 5.0),
+        Penalty("Heart", "over", 30.0, 5.0),
+        Penalty("Trachea", "over", 32.0, 5.0),
+        Penalty("Ribs", "over", 34.0, 2.0),
+        Penalty("Right Lung", "over", 0.2 * rx, 1.0),
+        Penalty("Left Lung", "over", 0.2 * rx, 1.0),
+        Penalty("Body", "over", 0.6 * rx, 1.0),
+    ))
+
+
+@dataclass
+class Plan:
+    patient: str
+    beams: list[int]  # beam node indices
+    weights: np.ndarray  # MU per beamlet over the course, after normalization
+    dose_gy: np.ndarray  # per dose-matrix row (body voxels)
+    mu_per_beam: np.ndarray  # per fraction
+    total_mu: float  # per fraction
+    beam_on_min: float
+    normalization: float  # factor applied so that D95 = Rx
+    status: str
+    objective: float  # the FMO objective of the last round (before normalization)
+    solve_seconds: float
+    rounds: int
+    checks: list[CheckRow]
+    protocol: Protocol
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+
+def ring_rows(patient: PatientData, inner_mm: float = 10.0, outer_mm: float = 30.0) -> np.ndarray:
+    """Dose-matrix rows of normal tissue between 1 and 3 cm from the PTV."""
+    from scipy.ndimage import distance_transform_edt
+
+    ph = patient.phantom
+    dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
+    ring = (dist > inner_mm) & (dist <= outer_mm) & ph.masks["Body"]
+    pos = np.full(ph.density.size, -1, dtype=np.int64)
+    pos[patient.voxel_index] = np.arange(patient.voxel_index.size)
+    rows = pos[np.flatnonzero(ring.ravel())]
+    return rows[rows >= 0]
+
+
+def _sample(rows: np.ndarray, k: int) -> np.ndarray:
+    if rows.size <= k:
+        return rows
+    return rows[np.linspace(0, rows.size - 1, k).astype(np.int64)]
+
+
+def mu_per_beam(weights: np.ndarray, rects: np.ndarray, beam_of: np.ndarray, n_beams: int
+                ) -> np.ndarray:
+    """Sliding-window MU of each beam: per leaf row, the sum of the fluence's rises along the
+    leaf travel; the beam's MU is its largest row (all rows are delivered at once)."""
+    out = np.zeros(n_beams)
+    for b in np.unique(beam_of):
+        sel = np.flatnonzero(beam_of == b)
+        best = 0.0
+        for v0 in np.unique(rects[sel, 2]):
+            row = sel[rects[sel, 2] == v0]
+            row = row[np.argsort(rects[row, 0])]
+            f = np.concatenate([[0.0], weights[row]])
+            best = max(best, float(np.clip(np.diff(f), 0, None).sum()))
+        out[b] = best
+    return out
+
+
+def solve_penalized(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
+                    terms: list[tuple[Penalty, np.ndarray]], rx: float, proto: Protocol,
+                    Dm: sp.csr_matrix, hard: list[tuple[np.ndarray, float]] = ()
+                    ) -> tuple[np.ndarray, str, float]:
+    """min  sum_p w_p / |s_p| / rx^2 |(one-sided gap)_+|^2 + mu sum(x)/n + sw |Dm x|^2 / m
+    over x >= 0, dose d = P x + S (B x). Returns (x, status, objective value)."""
+    n = P.shape[1]
+    mu = proto.mu_weight / n
+    sw = proto.smooth_weight / max(Dm.shape[0], 1)
+    if proto.backend == "clarabel":
+        x = cp.Variable(n, nonneg=True)
+        d = P @ x + S @ (B @ x)
+        obj = []
+        for p, idx in terms:
+            di = d[idx]
+            gap = (p.threshold_gy - di) if p.kind == "under" else (di - p.threshold_gy)
+            obj.append(p.weight / idx.size / rx**2 * cp.sum_squares(cp.pos(gap)))
+        obj.append(mu * cp.sum(x))
+        if Dm.shape[0]:
+            obj.append(sw * cp.sum_squares(Dm @ x))
+        prob = cp.Problem(cp.Minimize(cp.sum(obj)), [d[idx] <= lim for idx, lim in hard])
+        prob.solve(solver=cp.CLARABEL)
+        if x.value is None:
+            return np.zeros(n), str(prob.status), float("inf")
+        return np.asarray(x.value), str(prob.status), float(prob.value)
+    if hard:
+        raise ValueError("fmo: hard limits need backend='clarabel'")
+    PT, ST, BT, DmT = P.T.tocsr(), S.T.tocsr(), B.T.tocsr(), Dm.T.tocsr()
+    coef = [(p.kind == "under", p.threshold_gy, p.weight / idx.size / rx**2, idx)
+            for p, idx in terms]
+
+    def fg(x: np.ndarray) -> tuple[float, np.ndarray]:
+        d = P @ x + S @ (B @ x)
+        g = np.zeros_like(d)
+        f = 0.0
+        for under, t, w, idx in coef:
+            r = np.maximum((t - d[idx]) if under else (d[idx] - t), 0.0)
+            f += w * float(r @ r)
+            g[idx] += (-2.0 if under else 2.0) * w * r  # idx has no repeats
+        Dx = Dm @ x
+        grad = PT @ g + BT @ (ST @ g) + mu + 2.0 * sw * (DmT @ Dx)
+        return f + mu * float(x.sum()) + sw * float(Dx @ Dx), grad
+
+    res = minimize(fg, np.ones(n), jac=True, method="L-BFGS-B", bounds=[(0, None)] * n,
+                   options={"maxiter": proto.max_iter, "ftol": 1e-11, "gtol": 1e-8})
+    return res.x, "optimal" if res.success else f"inaccurate ({res.message})", float(res.fun)
+
+
+class FluenceOptimizer:
+    """FMO for one patient: the structure rows and samples are prepared once per patient."""
+
+    def __init__(self, patient: PatientData, protocol: Protocol | None = None,
+                 constraints=LUNG_SBRT_5FX):
+        self.patient = patient
+        self.rx = float(patient.case.spec.prescription_gy)
+        self.protocol = protocol or default_protocol(self.rx)
+        self.constraints = constraints
+        self.rows_excl = patient.structure_rows()
+        self.rows_excl["Ring"] = np.setdiff1d(ring_rows(patient), np.concatenate(
+            [self.rows_excl.get(n, np.array([], int)) for n in ("Target", *OARS)]))
+        self.rows_full = self._full_rows()
+
+    def _full_rows(self) -> dict[str, np.ndarray]:
+        """Rows of each structure with overlaps kept (how clinical DVHs are computed)."""
+        ph = self.patient.phantom
+        pos = np.full(ph.density.size, -1, dtype=np.int64)
+        pos[self.patient.voxel_index] = np.arange(self.patient.voxel_index.size)
+        out = {}
+        for name, m in ph.masks.items():
+            r = pos[np.flatnonzero(m.ravel())]
+            out[name] = r[r >= 0]
+        out["Lungs-GTV"] = np.union1d(out["Right Lung"], out["Left Lung"])
+        return out
+
+    def beam_columns(self, beams: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Dose-matrix columns (beamlets) of the given beam nodes, and the beams' 0-based ids."""
+        nodes = self.patient.nodes
+        beam_nodes = [i for i in range(nodes.coords.shape[0]) if i != nodes.home]
+        index = {n: k for k, n in enumerate(beam_nodes)}
+        unknown = [b for b in beams if b not in index]
+        if unknown:
+            raise ValueError(f"{self.patient.name}: nodes {unknown} are not beam nodes")
+        ids = np.array([index[b] for b in beams])
+        return self.patient.dose.columns_of(ids), ids
+
+    def _system(self, cols: np.ndarray, rows: np.ndarray
+                ) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+        """(P, S, B) with dose in Gy = P x + S (B x): primary, per-beam scatter, beam sums.
+
+        The scatter is rank one per beam; materialized it would make A dense in every voxel a
+        beam's scatter reaches, so the optimizer keeps it factored through B x (one auxiliary
+        value per beam)."""
+        dm = self.patient.dose
+        beams = np.unique(dm.beamlet_beam[cols])
+        P = sp.csr_matrix(dm.primary[:, cols][rows]) / 100.0  # cGy per MU -> Gy per MU
+        S = sp.csr_matrix(dm.scatter[:, beams][rows]) / 100.0
+        B = dm.beam_sum_operator(cols)[beams]
+        return P, S, sp.csr_matrix(B)
+
+    def solve(self, beams: list[int]) -> Plan:
+        t0 = time.perf_counter()
+        cols, _ = self.beam_columns(list(beams))
+        proto = self.protocol
+        rounds = 0
+        while True:
+            rounds += 1
+            x, status = self._solve_once(cols, proto)
+            plan = self._finish(list(beams), cols, x, status, proto, rounds, t0)
+            failing = {c.structure for c in plan.checks if not c.passed}
+            if not failing or rounds >= proto.max_rounds:
+                return plan
+            proto = self._escalate(proto, failing)
+
+    def _escalate(self, proto: Protocol, failing: set[str]) -> Protocol:
+        alias = {"Lungs-GTV": ("Right Lung", "Left Lung")}
+        targets = set()
+        for s in failing:
+            targets.update(alias.get(s, (s,)))
+        new = []
+        for p in proto.penalties:
+            if p.structure in targets and p.kind == "over":
+                p = replace(p, weight=p.weight * proto.weight_growth, threshold_gy=0.9 * p.threshold_gy)
+            new.append(p)
+        return replace(proto, penalties=tuple(new))
+
+    def _solve_once(self, cols: np.ndarray, proto: Protocol) -> tuple[np.ndarray, str]:
+        rows_used: dict[str, np.ndarray] = {}
+        for p in proto.penalties:
+            r = self.rows_excl.get(p.structure)
+            if r is None or r.size == 0:
+                continue
+            k = r.size if p.structure == "Target" else proto.max_voxels_per_structure
+            rows_used[p.structure] = _sample(r, k)
+        all_rows = np.unique(np.concatenate(list(rows_used.values())))
+        P, S, B = self._system(cols, all_rows)
+        where = {s: np.searchsorted(all_rows, r) for s, r in rows_used.items()}
+        # scale variables so that a plan of ~Rx at the target has x of order 1
+        ones = np.ones(cols.size)
+        typical = float((P @ ones + S @ (B @ ones))[where["Target"]].mean())
+        scale = self.rx / max(typical, 1e-12)
+        terms = [(p, where[p.structure]) for p in proto.penalties if p.structure in where]
+        P, S = P * scale, S * scale
+        hard = [(where[s], lim) for s, lim in proto.hard_max_gy.items() if s in where]
+        x, status, obj = solve_penalized(P, S, B, terms, self.rx, proto,
+                                         self._smoothing_operator(cols), hard)
+        self.last_objective = obj
+        return np.clip(x, 0, None) * scale, status
+
+    def _smoothing_operator(self, cols: np.ndarray) -> sp.csr_matrix:
+        """Differences of neighbouring beamlets along the leaf travel, within each leaf row."""
+        dm = self.patient.dose
+        rects, beam = dm.beamlets[cols], dm.beamlet_beam[cols]
+        order = np.lexsort((rects[:, 0], rects[:, 2], beam))
+        a, b = order[:-1], order[1:]
+        same = ((beam[a] == beam[b]) & (rects[a, 2] == rects[b, 2])
+                & np.isclose(rects[a, 1], rects[b, 0]))
+        a, b = a[same], b[same]
+        k = np.arange(a.size)
+        return sp.csr_matrix((np.r_[np.ones(a.size), -np.ones(a.size)], (np.r_[k, k], np.r_[a, b])),
+                             shape=(a.size, cols.size))
+
+    def _finish(self, beams, cols, x, status, proto, rounds, t0) -> Plan:
+        dm = self.patient.dose
+        dose = dm.dose(x, cols) / 100.0
+        d95 = dose_at_volume(dose[self.rows_full["Target"]], 95)
+        factor = self.rx / d95 if d95 > 0 else 0.0
+        x = x * factor
+        dose = dose * factor
+        rects = dm.beamlets[cols]
+        beam_of = np.searchsorted(np.unique(dm.beamlet_beam[cols]), dm.beamlet_beam[cols])
+        mu = mu_per_beam(x, rects, beam_of, len(beams)) / N_FRACTIONS
+        metrics = self.metrics(dose)
+        checks = check_plan(metrics, self.rx, self.constraints)
+        return Plan(patient=self.patient.name, beams=list(beams), weights=x, dose_gy=dose,
+                    mu_per_beam=mu, total_mu=float(mu.sum()), beam_on_min=float(mu.sum()) / 1000.0,
+                    normalization=float(factor), status=status,
+                    objective=float(getattr(self, "last_objective", float("nan"))),
+                    solve_seconds=time.perf_counter() - t0, rounds=rounds, checks=checks,
+                    protocol=proto)
+
+    def metrics(self, dose: np.ndarray) -> dict[tuple[str, str], float]:
+        out: dict[tuple[str, str], float] = {}
+        for k, v in target_metrics(dose[self.rows_full["Target"]]).items():
+            out["Target", k] = v
+        for s in (*OARS, "Lungs-GTV"):
+            for k, v in oar_metrics(dose[self.rows_full[s]]).items():
+                out[s, k] = v
+        conf = conformity(dose[self.rows_full["Body"]], self.rows_full["Target"].size, self.rx)
+        for k, v in conf.items():
+            out["Target", k] = v
+        return out
