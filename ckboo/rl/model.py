@@ -1,0 +1,124 @@
+"""Q-network: a graph-attention encoder over the complete instance graph and a per-node Q head.
+
+Encoder (paper 3.3, 3.7): node features = static (normalized coordinates, OAR dose, target
+dose, dose ratio) + dynamic flags (selected, current, home), embedded and passed through
+transformer-style blocks whose multi-head attention over all node pairs carries the edge
+information as an additive bias per head (a learned mix of the scaled distance and the cosine
+of the angle between beam axes). Dense attention on the complete graph: on 2 CPU cores it is
+one batched matmul per head, far cheaper than sparse message passing over 10^4 edges.
+
+Head (paper 3.7): for every candidate node, an MLP with hidden layers 128-64-32, ReLU and no
+output activation reads the candidate's embedding with the state context (current node's
+embedding, mean embedding of the chosen beams, graph mean) and the candidate's step features
+(distance from the current node, dose term, spread increment, return leg on the last step,
+steps left); a state-value MLP on the context adds the part shared by all actions (the cost
+of the remaining steps, dueling-style). With ``residual`` the output is
+Q = -reward_scale x (greedy step cost) + V(s) + f(s, a), the last layer of f starting at zero:
+training starts from the greedy policy and only has to learn the look-ahead. Linear layers use Xavier-uniform initialization with gain sqrt(2) (paper 4.3).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ckboo.rl.env import N_STATIC, State
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    dim: int = 128
+    heads: int = 8
+    layers: int = 2
+    ffn: int = 256
+    hidden: tuple[int, int, int] = (128, 64, 32)
+    residual: bool = True
+    reward_scale: float = 0.1
+    correction: float = 0.05  # |f| <= correction (scaled reward units, about one step cost)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class AttentionBlock(nn.Module):
+    def __init__(self, dim: int, heads: int, ffn: int):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Linear(ffn, dim))
+
+    def forward(self, h: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        B, n, d = h.shape
+        q, k, v = self.qkv(self.norm1(h)).view(B, n, 3, self.heads, d // self.heads).unbind(2)
+        a = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                           attn_mask=bias)
+        h = h + self.out(a.transpose(1, 2).reshape(B, n, d))
+        return h + self.ff(self.norm2(h))
+
+
+class QNetwork(nn.Module):
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.embed = nn.Linear(N_STATIC + 3, cfg.dim)
+        self.edge = nn.Linear(2, cfg.heads)
+        self.blocks = nn.ModuleList(AttentionBlock(cfg.dim, cfg.heads, cfg.ffn)
+                                    for _ in range(cfg.layers))
+        h1, h2, h3 = cfg.hidden
+        self.head = nn.Sequential(nn.Linear(4 * cfg.dim + 5, h1), nn.ReLU(), nn.Linear(h1, h2),
+                                  nn.ReLU(), nn.Linear(h2, h3), nn.ReLU(), nn.Linear(h3, 1))
+        # state value: the part of Q shared by all actions (the cost of the remaining steps),
+        # so that the per-action head only has to learn differences between actions
+        self.value = nn.Sequential(nn.Linear(3 * cfg.dim + 1, h2), nn.ReLU(), nn.Linear(h2, 1))
+        gain = math.sqrt(2.0)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight, gain=gain)
+                nn.init.zeros_(m.bias)
+        if cfg.residual:
+            nn.init.zeros_(self.head[-1].weight)
+
+    def forward(self, env: State) -> torch.Tensor:
+        """Q-values (B, n) of the states; -inf on masked actions."""
+        d = env.d
+        B, n = d.batch, d.n
+        ar = torch.arange(B)
+        cur = torch.zeros(B, n)
+        cur[ar, env.current] = 1.0
+        home = torch.zeros(B, n)
+        home[ar, d.home] = 1.0
+        x = torch.cat([d.node_feats, env.selected.float()[..., None], cur[..., None],
+                       home[..., None]], dim=-1)
+        h = self.embed(x)
+        dist = torch.nan_to_num(d.dist.float(), posinf=2.0).clamp(max=2.0)
+        bias = self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2)
+        for blk in self.blocks:
+            h = blk(h, bias)
+        chosen = (env.selected & (torch.arange(n)[None, :] != d.home[:, None])).float()
+        n_chosen = chosen.sum(1, keepdim=True).clamp(min=1.0)
+        ctx = torch.cat([h[ar, env.current], (chosen[..., None] * h).sum(1) / n_chosen,
+                         h.mean(1)], dim=-1)
+        cost = env.step_costs()
+        finite = torch.isfinite(cost)
+        last = ((env.t == d.n_beams - 1) & d.return_home).float()[:, None]
+        back = torch.nan_to_num(d.dist[ar, :, d.home], posinf=2.0).float() * last
+        step = torch.stack([
+            torch.nan_to_num(d.dist[ar, env.current], posinf=2.0).float(), d.score.float(),
+            env.spread_acc.float(), back,
+            ((d.n_beams - env.t).float() / d.n_beams)[:, None].expand(B, n)], dim=-1)
+        z = torch.cat([h, ctx[:, None, :].expand(B, n, ctx.shape[-1]), step], dim=-1)
+        steps_left = ((d.n_beams - env.t).float() / d.n_beams)[:, None]
+        f = self.head(z).squeeze(-1)
+        if self.cfg.residual:  # a bounded correction of the greedy step cost
+            f = self.cfg.correction * torch.tanh(f / self.cfg.correction)
+        q = f + self.value(torch.cat([ctx, steps_left], dim=-1))
+        if self.cfg.residual:
+            q = q - self.cfg.reward_scale * torch.where(finite, cost, torch.zeros_like(cost)).float()
+        return q.masked_fill(~env.action_mask(), float("-inf"))

@@ -1,0 +1,58 @@
+"""Decoding with a trained Q-network: greedy (the paper) and sampled rollouts (dqn-search)."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from ckboo.instance import Instance
+from ckboo.rl.env import BatchEnv, stack_instances
+from ckboo.rl.model import QNetwork
+
+
+@torch.no_grad()
+def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
+            generator: torch.Generator | None = None) -> list[list[int]]:
+    """One trajectory per instance (same size); greedy when tau == 0, Boltzmann otherwise."""
+    env = BatchEnv(stack_instances(insts), reward_scale=net.cfg.reward_scale)
+    while not env.done:
+        q = net(env.state())
+        if tau > 0:
+            logits = q / tau
+            logits = logits - logits.max(dim=1, keepdim=True).values
+            a = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=generator).squeeze(1)
+        else:
+            a = q.argmax(dim=1)
+        env.step(a)
+    return [row.tolist() for row in env.sequence]
+
+
+def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128) -> list[list[int]]:
+    """Greedy sequences for instances of any sizes (batched per size)."""
+    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for k, inst in enumerate(insts):
+        groups[inst.n_nodes, inst.n_beams].append(k)
+    out: list[list[int]] = [[] for _ in insts]
+    for idx in groups.values():
+        for s in range(0, len(idx), batch):
+            chunk = idx[s:s + batch]
+            for k, seq in zip(chunk, rollout(net, [insts[i] for i in chunk]), strict=True):
+                out[k] = seq
+    return out
+
+
+def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int) -> list[list[int]]:
+    """The greedy trajectory plus k - 1 Boltzmann samples, in one batch."""
+    g = torch.Generator().manual_seed(int(seed))
+    seqs = rollout(net, [inst], 0.0)
+    if k > 1:
+        seqs += rollout(net, [inst] * (k - 1), tau, g)
+    return [s for s in seqs if len(set(s)) == len(s)]
+
+
+def objective_of(insts: list[Instance], seqs: list[list[int]]) -> np.ndarray:
+    from ckboo.objective import evaluate
+
+    return np.array([evaluate(i, s).total for i, s in zip(insts, seqs, strict=True)])

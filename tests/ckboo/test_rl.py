@@ -1,0 +1,163 @@
+"""The RL groundwork: environment returns, masking, replay sampling, checkpoints, training."""
+
+import numpy as np
+import pytest
+import torch
+
+from ckboo.generator import GeneratorConfig, random_instance
+from ckboo.objective import evaluate
+from ckboo.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ckboo.rl.env import BatchEnv, BooEnv, State, stack_instances
+from ckboo.rl.model import ModelConfig, QNetwork
+from ckboo.rl.policy import greedy_decode, sample_decode
+from ckboo.rl.replay import PrioritizedReplay, SumTree
+
+SMALL = ModelConfig(dim=16, heads=2, layers=1, ffn=32)
+
+
+@pytest.mark.parametrize("shaped", [True, False])
+@pytest.mark.parametrize("ret", [True, False])
+def test_episode_return_is_minus_the_evaluator_total(shaped, ret):
+    inst = random_instance(3, GeneratorConfig(n_beam_nodes=30, n_beams=8, return_home=ret))
+    env = BooEnv(inst, reward_scale=1.0, shaped=shaped)
+    obs, info = env.reset(seed=1)
+    total, done = 0.0, False
+    while not done:
+        a = env.sample_action()
+        assert info["action_mask"][a]
+        obs, r, done, _, info = env.step(a)
+        total += r
+    assert total == pytest.approx(-evaluate(inst, obs["sequence"]).total, rel=1e-12)
+
+
+def test_shaped_and_unshaped_returns_are_equal_for_every_trajectory():
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=25, n_beams=6)) for s in range(4)]
+    d = stack_instances(insts)
+    rng = np.random.default_rng(0)
+    acts = [torch.tensor(rng.permutation(np.arange(1, 26))[:6]) for _ in range(4)]
+    rets = []
+    for shaped in (True, False):
+        env = BatchEnv(d, shaped=shaped)
+        total = torch.zeros(4, dtype=torch.float64)
+        for t in range(6):
+            total += env.step(torch.stack([a[t] for a in acts]))
+        rets.append(total)
+    assert torch.allclose(rets[0], rets[1], rtol=1e-12)
+
+
+def test_masking_never_allows_selected_or_forbidden():
+    inst = random_instance(5, GeneratorConfig(n_beam_nodes=12, n_beams=5))
+    inst = inst.with_changes(forbidden=[[0, 3], [0, 4]])
+    env = BatchEnv(stack_instances([inst]))
+    m = env.action_mask()[0]
+    assert not m[0] and not m[3] and not m[4] and m[1]
+    env.step(torch.tensor([1]))
+    assert not env.action_mask()[0, 1]
+    with pytest.raises(ValueError, match="visited node or crosses a forbidden edge"):
+        env.step(torch.tensor([1]))
+
+
+def test_state_from_prefixes_matches_stepping():
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=20, n_beams=5)) for s in range(2)]
+    d = stack_instances(insts)
+    env = BatchEnv(d)
+    for a in ([3, 4], [7, 9], [1, 2]):
+        env.step(torch.tensor(a))
+    s = State.from_prefixes(d, env.sequence, torch.tensor([3, 3]))
+    assert torch.equal(s.selected, env.selected) and torch.equal(s.current, env.current)
+    assert torch.allclose(s.spread_acc, env.spread_acc)
+
+
+def test_sum_tree_and_prioritized_sampling_proportions():
+    tree = SumTree(4)
+    tree.update(np.arange(4), np.array([1.0, 2.0, 3.0, 4.0]))
+    assert tree.total == 10.0 and tree.find(np.array([0.5, 1.5, 9.9])).tolist() == [0, 1, 3]
+    rb = PrioritizedReplay(4, {"x": ((), np.int64)}, alpha=1.0, eps=0.0)
+    rb.add(x=np.arange(4))
+    rb.update_priorities(np.arange(4), np.array([1.0, 2.0, 3.0, 4.0]))
+    rng = np.random.default_rng(0)
+    counts = np.zeros(4)
+    for _ in range(2000):
+        idx, batch, w = rb.sample(rng, 8, beta=1.0)
+        counts += np.bincount(idx, minlength=4)
+    assert counts / counts.sum() == pytest.approx([0.1, 0.2, 0.3, 0.4], abs=0.01)
+    assert w.max() == 1.0
+
+
+def test_network_handles_any_size_and_starts_greedy():
+    net = QNetwork(SMALL)
+    for nodes, N in ((20, 5), (60, 12), (200, 25)):
+        inst = random_instance(nodes, GeneratorConfig(n_beam_nodes=nodes, n_beams=N))
+        seq = greedy_decode(net, [inst])[0]
+        assert len(set(seq)) == N and evaluate(inst, seq).feasible
+    # residual head at init: Q = -scale * step cost + V(s): the greedy step-cost policy
+    inst = random_instance(1, GeneratorConfig(n_beam_nodes=30, n_beams=6))
+    env = BatchEnv(stack_instances([inst]))
+    q = net(env.state())
+    cost = env.step_costs()
+    assert int(q.argmax()) == int(torch.where(env.action_mask(), cost, torch.inf).argmin())
+
+
+def test_sampled_decoding_is_seeded():
+    net = QNetwork(SMALL)
+    inst = random_instance(2, GeneratorConfig(n_beam_nodes=30, n_beams=6))
+    a = sample_decode(net, inst, k=8, tau=0.05, seed=3)
+    b = sample_decode(net, inst, k=8, tau=0.05, seed=3)
+    assert a == b and len(a) == 8
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    net = QNetwork(SMALL)
+    p = save_checkpoint(tmp_path / "c.pt", net, val_mean=1.5)
+    back, meta = load_checkpoint(p)
+    assert meta["val_mean"] == 1.5
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, back.state_dict()[k])
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "bad.pt")
+    torch.save({"format": "other/0"}, tmp_path / "fmt.pt")
+    with pytest.raises(CheckpointError, match="field 'format'"):
+        load_checkpoint(tmp_path / "fmt.pt")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_tiny_training_run_learns_and_checkpoints(tmp_path):
+    from ckboo.rl.train_dqn import Args, train
+
+    s = train(Args(minutes=0.25, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
+                   updates_per_round=10, eval_every_s=5.0, val_size=5, buffer=2000,
+                   instance_slots=64))
+    assert s["episodes"] > 0 and s["updates"] > 0
+    for f in ("best.pt", "last.pt", "train_log.csv", "summary.json", "training.png"):
+        assert (tmp_path / f).exists()
+    log = (tmp_path / "train_log.csv").read_text().splitlines()
+    assert len(log) >= 3 and np.isfinite([float(r.split(",")[4]) for r in log[2:]]).all()
+    load_checkpoint(tmp_path / "best.pt")
+
+
+def test_td_updates_decrease_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=20, n_beams=5)) for s in range(8)]
+    d = stack_instances(insts)
+    env = BatchEnv(d, reward_scale=0.1)
+    rewards = []
+    while not env.done:
+        rewards.append(env.step(env.step_costs().masked_fill(~env.action_mask(), np.inf).argmin(1)))
+    ret = torch.stack(rewards, 1).flip(1).cumsum(1).flip(1)  # Monte-Carlo return-to-go
+    t = torch.arange(5).repeat(8)
+    rows = torch.arange(8).repeat_interleave(5)
+    sub = stack_instances([insts[i] for i in rows.tolist()])
+    s = State.from_prefixes(sub, env.sequence[rows], t)
+    a, y = env.sequence[rows, t], ret[rows, t].float()
+    net = QNetwork(SMALL)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(60):
+        loss = ((net(s).gather(1, a[:, None]).squeeze(1) - y) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.2 * losses[0]
