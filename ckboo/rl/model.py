@@ -14,7 +14,8 @@ embedding, mean embedding of the chosen beams, graph mean) and the candidate's s
 steps left); a state-value MLP on the context adds the part shared by all actions (the cost
 of the remaining steps, dueling-style). With ``residual`` the output is
 Q = -reward_scale x (greedy step cost) + V(s) + f(s, a), the last layer of f starting at zero:
-training starts from the greedy policy and only has to learn the look-ahead. Linear layers use Xavier-uniform initialization with gain sqrt(2) (paper 4.3).
+training starts from the greedy policy and only has to learn the look-ahead.
+Linear layers use Xavier-uniform initialization with gain sqrt(2) (paper 4.3).
 """
 
 from __future__ import annotations

@@ -10,8 +10,9 @@ temperature annealed geometrically from exploration to exploitation. Transitions
 prioritized replay (proportional, alpha; importance weights with beta annealed to 1). Targets
 are n-step returns (n = ``n_step``) bootstrapped with double DQN from a target network
 synchronized every ``target_sync`` updates; Huber loss weighted by the importance weights;
-Adam (1e-4: the paper's 4e-4 diverged here), batch 32. Every ``eval_every_s`` seconds the greedy policy is scored on the fixed
-100 validation instances next to random (best, worst, mean of 50) and the heuristic; the
+Adam (1e-4: the paper's 4e-4 diverged here), batch 32. Every ``eval_every_s`` seconds the
+greedy policy is scored on the fixed 100 validation instances next to random (best, worst,
+mean of 50) and the heuristic; the
 checkpoint with the best validation mean is kept. At the end the best checkpoint is scored on
 the test set. Outputs in ``--out``: best.pt, last.pt, train_log.csv, summary.json, training.png.
 """
