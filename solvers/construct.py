@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from ckboo.instance import Instance
+from ckboo.solution import Solution, make_solution
 
 # rank(current node, partial sequence, candidate nodes) -> candidates in the order to try them
 Ranker = Callable[[int, list[int], np.ndarray], np.ndarray]
@@ -85,3 +87,22 @@ def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 20
             return partial
         stack.append(children())
     raise NoFeasiblePath("exhaustive search found no sequence that avoids the forbidden edges")
+
+
+def packaged(instance: Instance, solver: str, seed: int,
+             build: Callable[[], tuple[list[int], dict[str, Any]]]) -> Solution:
+    """Run ``build`` (a sequence and extras) and package the outcome as a Solution: feasible,
+    or infeasible / unknown with the search's reason."""
+    t0 = time.perf_counter()
+    try:
+        seq, extras = build()
+    except NoFeasiblePath as exc:
+        return make_solution(instance, solver, None, status="infeasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed,
+                             extras={"reason": str(exc)})
+    except SearchLimitReached as exc:
+        return make_solution(instance, solver, None, status="unknown",
+                             wall_time_s=time.perf_counter() - t0, seed=seed,
+                             extras={"reason": str(exc)})
+    return make_solution(instance, solver, seq, status="feasible",
+                         wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)

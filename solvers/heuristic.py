@@ -18,8 +18,8 @@ import numpy as np
 
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
-from ckboo.solution import Solution, make_solution
-from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
+from ckboo.solution import Solution
+from solvers.construct import build_sequence, packaged
 
 DEFAULT_N_NEAREST = 10
 
@@ -54,18 +54,11 @@ class NearestNHeuristic(Solver):
         return np.concatenate([order_head, order_tail])
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
-        t0 = time.perf_counter()
-        try:
+        deadline = time.perf_counter() + time_limit
+
+        def build() -> tuple[list[int], dict]:
             seq = build_sequence(instance, lambda c, p, cand: self.rank(instance, c, p, cand),
-                                 deadline=t0 + time_limit)
-        except NoFeasiblePath as exc:
-            return make_solution(instance, self.name, None, status="infeasible",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc)})
-        except SearchLimitReached as exc:
-            return make_solution(instance, self.name, None, status="unknown",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc)})
-        return make_solution(instance, self.name, seq, status="feasible",
-                             wall_time_s=time.perf_counter() - t0, seed=seed,
-                             extras={"n_nearest": self.n_nearest})
+                                 deadline=deadline)
+            return seq, {"n_nearest": self.n_nearest}
+
+        return packaged(instance, self.name, seed, build)

@@ -28,8 +28,8 @@ import numpy as np
 
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
-from ckboo.solution import Solution, make_solution
-from solvers.construct import NoFeasiblePath, SearchLimitReached
+from ckboo.solution import Solution
+from solvers.construct import NoFeasiblePath, SearchLimitReached, packaged
 
 EPS = 1e-12
 DEFAULT_MAX_STALL = 300
@@ -301,17 +301,5 @@ class IteratedLocalSearch(Solver):
         self.max_stall = max_stall
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
-        t0 = time.perf_counter()
-        try:
-            seq, stats = ils_sequence(instance, time_limit=time_limit, seed=seed,
-                                      max_stall=self.max_stall)
-        except NoFeasiblePath as exc:
-            return make_solution(instance, self.name, None, status="infeasible",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc)})
-        except SearchLimitReached as exc:
-            return make_solution(instance, self.name, None, status="unknown",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc)})
-        return make_solution(instance, self.name, seq, status="feasible",
-                             wall_time_s=time.perf_counter() - t0, seed=seed, extras=stats)
+        return packaged(instance, self.name, seed, lambda: ils_sequence(
+            instance, time_limit=time_limit, seed=seed, max_stall=self.max_stall))
