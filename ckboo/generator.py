@@ -19,7 +19,7 @@ stand-in (a random lung layout per instance; an organ's dose is high when the be
 through it, lower when it exits through it) kept for generalization tests.
 
 Default spread constant K = 0.002: on 100-node sphere instances with N = 25 it makes the three
-terms of the greedy heuristic's solution the same order (distance 5.0, dose 4.5, spread 3.0 on
+terms of the greedy heuristic's solution the same order (distance 5.1, dose 4.4, spread 2.9 on
 average over 20 validation instances; K = 0.01 would make spread 12 against distance 5.5).
 ``scripts/calibrate_k.py`` prints the table.
 """

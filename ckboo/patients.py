@@ -68,7 +68,7 @@ PATIENTS: dict[str, PatientCase] = {
                     prescription_gy=60.0),
         n_beams_nodes=91, node_phase=0.7),
     "patient3": PatientCase(
-        PhantomSpec(name="patient3", tumor_center=(-42.0, -15.0, 12.0), tumor_radius_mm=18.0,
+        PhantomSpec(name="patient3", tumor_center=(-50.0, -15.0, 12.0), tumor_radius_mm=18.0,
                     prescription_gy=50.0),
         n_beams_nodes=104, node_phase=1.9),
 }

@@ -3,9 +3,9 @@
 From home, the n nearest feasible unvisited beams are the candidates for the next step; each is
 scored by what choosing it adds to the objective (leg distance + its dose term + its spread
 against the beams chosen so far, + the return leg on the last step) and the cheapest is
-appended. n = 10 by default: mean validation objective 12.63, against 20.53 for n = 3, 15.48
-for n = 5 and 12.13 when every node is a candidate (``scripts/bench_baselines.py
---tune-heuristic``); 10 keeps the paper's nearest-n character within 4 % of the unrestricted
+appended. n = 10 by default: mean validation objective 12.24, against 20.12 for n = 3, 15.30
+for n = 5 and 11.98 when every node is a candidate (``scripts/bench_baselines.py
+--tune-heuristic``); 10 keeps the paper's nearest-n character within 2 % of the unrestricted
 greedy. With forbidden edges
 the remaining candidates follow, ranked by the same score, so a dead end backtracks.
 """
