@@ -120,6 +120,7 @@ def test_off_axis_scatter_is_low_but_present():
     prim, rows, vals = beam_dose(grid, pts, np.ones(4), geom)
     dm = DoseMatrix(prim, _scatter_col(rows, vals, 4), np.zeros(prim.shape[1], int), geom.beamlets)
     d = dm.dose(np.ones(prim.shape[1]))
+    assert np.allclose(dm.matrix() @ np.ones(prim.shape[1]), d)  # factored == materialized
     rel = d / d[0]
     assert 0.005 < rel[1] < 0.06  # 3 cm outside the field edge
     assert 0.0005 < rel[3] < rel[2] < rel[1]  # 8 cm outside: a few tenths of a percent
