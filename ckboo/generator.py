@@ -139,6 +139,29 @@ class PatientFeatureSource:
         return {k: v[idx] for k, v in self.pool.items()}
 
 
+@dataclass(frozen=True)
+class LogNormalDoseSource:
+    """Doses unlike the training set's, for generalization tests: every structure's dose drawn
+    independently from a log-normal with the log-mean and log-spread of the patients' pool."""
+
+    log_mean: dict[str, float]
+    log_std: dict[str, float]
+    roles: dict[str, dict[str, float | str]]
+
+    @classmethod
+    def from_pool(cls, src: PatientFeatureSource) -> LogNormalDoseSource:
+        logs = {k: np.log(np.maximum(v, 1e-6)) for k, v in src.pool.items()}
+        return cls({k: float(v.mean()) for k, v in logs.items()},
+                   {k: float(v.std()) for k, v in logs.items()}, src.roles)
+
+    def structures(self) -> dict[str, dict[str, float | str]]:
+        return {k: dict(v) for k, v in self.roles.items()}
+
+    def clean_doses(self, rng: np.random.Generator, directions: np.ndarray) -> dict[str, np.ndarray]:
+        n = directions.shape[0]
+        return {k: np.exp(rng.normal(self.log_mean[k], self.log_std[k], n)) for k in self.log_mean}
+
+
 _DEFAULT_SOURCE: PatientFeatureSource | None = None
 
 

@@ -137,7 +137,8 @@ def plot_log(log: list[dict], base: dict, path: Path) -> None:
     if "ils" in base:
         ax.axhline(base["ils"], color="tab:green", lw=1.5, ls="--", label="ILS (near-optimal)")
     ax.plot(ep, [r["val_mean"] for r in log], "o-", color="tab:blue", ms=3, label="DQN (greedy)")
-    ax.set(xlabel="training episodes", ylabel="mean objective on 100 validation instances (lower is better)",
+    ax.set_yscale("log")  # the random band spans an order of magnitude above the other lines
+    ax.set(xlabel="training episodes", ylabel="mean validation objective (log scale, lower is better)",
            title="Validation objective during training (paper Figure 4 analog)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)

@@ -1,0 +1,122 @@
+"""The Deep Q-Network agent as solvers: ``dqn`` (greedy decoding, the paper's), ``dqn-search``
+(sampled rollouts + the ILS polish) and ``heuristic-ls`` (the same polish after the greedy
+heuristic, for a fair comparison).
+
+The network is loaded once per process from the shipped checkpoint
+(``solvers/checkpoints/dqn.pt``) or from ``checkpoint=...``; torch is imported only when a DQN
+solver runs.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+from pathlib import Path
+
+from ckboo.instance import Instance
+from ckboo.objective import evaluate
+from ckboo.registry import Solver, register
+from ckboo.solution import Solution, make_solution
+from solvers.construct import packaged
+from solvers.heuristic import NearestNHeuristic
+from solvers.ils import polish
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
+
+
+@lru_cache(maxsize=4)
+def _network(path: str):
+    from ckboo.rl.checkpoint import load_checkpoint
+
+    net, _ = load_checkpoint(path)
+    return net
+
+
+def _dead_end(instance: Instance, solver: str, t0: float, seed: int, why: str) -> Solution:
+    """Decoding hit a forbidden-edge dead end: infeasible if the backtracking search proves
+    that no path exists, unknown otherwise."""
+    proof = NearestNHeuristic().solve(instance, time_limit=5.0, seed=seed)
+    status = "infeasible" if proof.status == "infeasible" else "unknown"
+    reason = proof.extras.get("reason", why) if status == "infeasible" else why
+    return make_solution(instance, solver, None, status=status,
+                         wall_time_s=time.perf_counter() - t0, seed=seed, extras={"reason": reason})
+
+
+@register
+class DqnGreedy(Solver):
+    name = "dqn"
+
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT) -> None:
+        self.checkpoint = str(checkpoint)
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        from ckboo.rl.policy import greedy_decode
+
+        t0 = time.perf_counter()
+        net = _network(self.checkpoint)  # a bad checkpoint is an error, not a result
+        try:
+            seq = greedy_decode(net, [instance])[0]
+        except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
+            return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
+        return make_solution(instance, self.name, seq, status="feasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed,
+                             extras={"checkpoint": Path(self.checkpoint).name})
+
+
+@register
+class DqnSearch(Solver):
+    """Best of ``k`` rollouts (the greedy one and k - 1 Boltzmann samples in one batch),
+    then the ILS polish on the best: it stops after ``max_stall`` kicks without improvement
+    (so the result depends on the seed, not the machine), or at ``polish_s`` seconds."""
+
+    name = "dqn-search"
+
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 16, tau: float = 0.01,
+                 polish_s: float = 0.8, max_stall: int = 50) -> None:
+        self.checkpoint, self.k, self.tau = str(checkpoint), k, tau
+        self.polish_s, self.max_stall = polish_s, max_stall
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        from ckboo.rl.policy import sample_decode
+
+        t0 = time.perf_counter()
+        net = _network(self.checkpoint)
+        try:
+            seqs = sample_decode(net, instance, self.k, self.tau, seed)
+        except ValueError as exc:
+            return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
+        best = min(seqs, key=lambda s: evaluate(instance, s).total)
+        rollout_obj = evaluate(instance, best).total
+        budget = max(0.0, min(self.polish_s, time_limit - (time.perf_counter() - t0)))
+        seq, stats = polish(instance, best, time_limit=budget, seed=seed, max_stall=self.max_stall)
+        return make_solution(instance, self.name, seq, status="feasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed,
+                             extras={"rollouts": len(seqs), "rollout_objective": rollout_obj,
+                                     **stats})
+
+
+@register
+class HeuristicLocalSearch(Solver):
+    """The greedy heuristic followed by the same polish as ``dqn-search``."""
+
+    name = "heuristic-ls"
+
+    def __init__(self, polish_s: float = 0.8, max_stall: int = 50) -> None:
+        self.polish_s, self.max_stall = polish_s, max_stall
+
+    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+        t0 = time.perf_counter()
+
+        def build():
+            start = NearestNHeuristic().solve(instance, time_limit=time_limit, seed=seed)
+            if start.sequence is None:
+                from solvers.construct import NoFeasiblePath, SearchLimitReached
+
+                exc = NoFeasiblePath if start.status == "infeasible" else SearchLimitReached
+                raise exc(start.extras.get("reason", start.status))
+            budget = max(0.0, min(self.polish_s, time_limit - (time.perf_counter() - t0)))
+            seq, stats = polish(instance, start.sequence, time_limit=budget, seed=seed,
+                                max_stall=self.max_stall)
+            return seq, {"start_objective": start.objective, **stats}
+
+        return packaged(instance, self.name, seed, build)
