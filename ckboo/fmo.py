@@ -111,11 +111,7 @@ def ring_rows(patient: PatientData, inner_mm: float = 10.0, outer_mm: float = 30
 
     ph = patient.phantom
     dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
-    ring = (dist > inner_mm) & (dist <= outer_mm) & ph.masks["Body"]
-    pos = np.full(ph.density.size, -1, dtype=np.int64)
-    pos[patient.voxel_index] = np.arange(patient.voxel_index.size)
-    rows = pos[np.flatnonzero(ring.ravel())]
-    return rows[rows >= 0]
+    return patient.rows_of((dist > inner_mm) & (dist <= outer_mm) & ph.masks["Body"])
 
 
 def _sample(rows: np.ndarray, k: int) -> np.ndarray:
@@ -205,13 +201,7 @@ class FluenceOptimizer:
 
     def _full_rows(self) -> dict[str, np.ndarray]:
         """Rows of each structure with overlaps kept (how clinical DVHs are computed)."""
-        ph = self.patient.phantom
-        pos = np.full(ph.density.size, -1, dtype=np.int64)
-        pos[self.patient.voxel_index] = np.arange(self.patient.voxel_index.size)
-        out = {}
-        for name, m in ph.masks.items():
-            r = pos[np.flatnonzero(m.ravel())]
-            out[name] = r[r >= 0]
+        out = {name: self.patient.rows_of(m) for name, m in self.patient.phantom.masks.items()}
         out["Lungs-GTV"] = np.union1d(out["Right Lung"], out["Left Lung"])
         return out
 

@@ -85,15 +85,17 @@ class PatientData:
     dose: DoseMatrix
     build_seconds: float = 0.0
 
-    def structure_rows(self) -> dict[str, np.ndarray]:
-        """Dose-matrix rows of each structure, one structure per voxel (priority order)."""
+    def rows_of(self, mask: np.ndarray) -> np.ndarray:
+        """Dose-matrix rows of the voxels of a boolean phantom mask (voxels outside the body,
+        which have no row, are dropped)."""
         pos = np.full(self.phantom.density.size, -1, dtype=np.int64)
         pos[self.voxel_index] = np.arange(self.voxel_index.size)
-        out = {}
-        for name, m in self.phantom.exclusive_masks().items():
-            rows = pos[np.flatnonzero(m.ravel())]
-            out[name] = rows[rows >= 0]
-        return out
+        rows = pos[np.flatnonzero(mask.ravel())]
+        return rows[rows >= 0]
+
+    def structure_rows(self) -> dict[str, np.ndarray]:
+        """Dose-matrix rows of each structure, one structure per voxel (priority order)."""
+        return {name: self.rows_of(m) for name, m in self.phantom.exclusive_masks().items()}
 
 
 def beamlet_grid() -> np.ndarray:

@@ -89,6 +89,14 @@ def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 20
     raise NoFeasiblePath("exhaustive search found no sequence that avoids the forbidden edges")
 
 
+def sequence_or_raise(solution: Solution) -> list[int]:
+    """The sequence of a constructive solution, or the search exception its status stands for."""
+    if solution.sequence is None:
+        exc = NoFeasiblePath if solution.status == "infeasible" else SearchLimitReached
+        raise exc(solution.extras.get("reason", solution.status))
+    return list(solution.sequence)
+
+
 def packaged(instance: Instance, solver: str, seed: int,
              build: Callable[[], tuple[list[int], dict[str, Any]]]) -> Solution:
     """Run ``build`` (a sequence and extras) and package the outcome as a Solution: feasible,

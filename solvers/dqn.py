@@ -17,7 +17,7 @@ from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution, make_solution
-from solvers.construct import packaged
+from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
 from solvers.ils import polish
 
@@ -109,13 +109,9 @@ class HeuristicLocalSearch(Solver):
 
         def build():
             start = NearestNHeuristic().solve(instance, time_limit=time_limit, seed=seed)
-            if start.sequence is None:
-                from solvers.construct import NoFeasiblePath, SearchLimitReached
-
-                exc = NoFeasiblePath if start.status == "infeasible" else SearchLimitReached
-                raise exc(start.extras.get("reason", start.status))
+            first = sequence_or_raise(start)
             budget = max(0.0, min(self.polish_s, time_limit - (time.perf_counter() - t0)))
-            seq, stats = polish(instance, start.sequence, time_limit=budget, seed=seed,
+            seq, stats = polish(instance, first, time_limit=budget, seed=seed,
                                 max_stall=self.max_stall)
             return seq, {"start_objective": start.objective, **stats}
 

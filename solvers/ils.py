@@ -29,7 +29,7 @@ import numpy as np
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution
-from solvers.construct import NoFeasiblePath, SearchLimitReached, packaged
+from solvers.construct import packaged, sequence_or_raise
 
 EPS = 1e-12
 DEFAULT_MAX_STALL = 300
@@ -250,11 +250,7 @@ def _feasible_start(instance: Instance) -> list[int]:
     if seq is None:  # forbidden edges: fall back on the backtracking greedy
         from solvers.heuristic import NearestNHeuristic
 
-        sol = NearestNHeuristic().solve(instance, time_limit=10.0, seed=0)
-        if sol.sequence is None:
-            exc = NoFeasiblePath if sol.status == "infeasible" else SearchLimitReached
-            raise exc(sol.extras.get("reason", sol.status))
-        seq = list(sol.sequence)
+        seq = sequence_or_raise(NearestNHeuristic().solve(instance, time_limit=10.0, seed=0))
     return seq
 
 

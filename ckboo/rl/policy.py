@@ -12,6 +12,14 @@ from ckboo.rl.env import BatchEnv, stack_instances
 from ckboo.rl.model import QNetwork
 
 
+def softmax_actions(q: torch.Tensor, tau: float, generator: torch.Generator | None = None
+                    ) -> torch.Tensor:
+    """One action per row, with probability proportional to exp(Q / tau) (masked: -inf)."""
+    logits = q / tau
+    logits = logits - logits.max(dim=1, keepdim=True).values
+    return torch.multinomial(torch.softmax(logits, dim=1), 1, generator=generator).squeeze(1)
+
+
 @torch.no_grad()
 def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
             generator: torch.Generator | None = None) -> list[list[int]]:
@@ -19,13 +27,7 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
     env = BatchEnv(stack_instances(insts), reward_scale=net.cfg.reward_scale)
     while not env.done:
         q = net(env.state())
-        if tau > 0:
-            logits = q / tau
-            logits = logits - logits.max(dim=1, keepdim=True).values
-            a = torch.multinomial(torch.softmax(logits, dim=1), 1, generator=generator).squeeze(1)
-        else:
-            a = q.argmax(dim=1)
-        env.step(a)
+        env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
     return [row.tolist() for row in env.sequence]
 
 

@@ -36,7 +36,7 @@ from ckboo.registry import make_solver
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
-from ckboo.rl.policy import greedy_decode, objective_of
+from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
 
 
@@ -106,12 +106,6 @@ class InstanceStore:
         t = torch.as_tensor(idx)
         return InstanceTensors(self.dist[t], self.score[t], self.spread[t], self.cos[t],
                                self.feats[t], self.home[t], self.n_beams, self.ret[t])
-
-
-def softmax_actions(q: torch.Tensor, tau: float, g: torch.Generator) -> torch.Tensor:
-    logits = q / tau
-    logits = logits - logits.max(dim=1, keepdim=True).values
-    return torch.multinomial(torch.softmax(logits, dim=1), 1, generator=g).squeeze(1)
 
 
 def baselines(val) -> dict[str, float]:
