@@ -10,7 +10,7 @@ that the treatment-time model can use the real beam-on time.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import matplotlib
@@ -47,10 +47,14 @@ def plan_patient(name: str, sequences: dict[str, list[int]], progress: bool = Tr
                  ) -> PatientPlans:
     patient = load_patient(name, progress=progress)
     opt = FluenceOptimizer(patient)
-    plans = {}
+    plans: dict[str, Plan] = {}
+    by_beams: dict[frozenset[int], Plan] = {}  # FMO depends on the beam set, not the order
     for method, seq in tqdm(sequences.items(), desc=f"FMO {name}", unit="plan",
                             disable=not progress, leave=False, file=sys.stderr):
-        plans[method] = opt.solve(seq)
+        key = frozenset(seq)
+        if key not in by_beams:
+            by_beams[key] = opt.solve(seq)
+        plans[method] = replace(by_beams[key], beams=list(seq))
     return PatientPlans(name, plans, opt)
 
 
