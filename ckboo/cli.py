@@ -1,12 +1,21 @@
-"""``python compare.py``: run the solvers, print Table 1, write ``table1.csv``."""
+"""``python compare.py``: run the solvers, the fluence optimization and the report.
+
+Writes into ``--out`` (default ``results/``): table1.csv, table2.csv, clinical_check.csv, the
+figures, report.md and run.json. Every file is written atomically; files that an earlier run
+listed in its run.json and this run no longer produces are removed, so a second run replaces
+the first cleanly without touching anything else in the folder.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from pathlib import Path
 
-from ckboo import harness
+from ckboo import harness, report
+from ckboo.atomic import write_text_atomic
 from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names
 
@@ -22,8 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="an instance file, a directory of them, or a comma-separated list")
     p.add_argument("--solvers", metavar="NAME,...",
                    help=f"solvers to run (default: all registered: {', '.join(solver_names())})")
-    p.add_argument("--time-limit", type=float, default=10.0, metavar="S",
-                   help="time limit per solver and instance, seconds (default 10)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help=f"time limit per solver and instance, seconds (default {DEFAULT_TIME_LIMIT:g})")
+    p.add_argument("--exact-time-limit", type=float, default=None, metavar="S",
+                   help="time limit of the exact solver (cpsat), seconds (default: --time-limit; "
+                        f"{PAPER_EXACT_TIME_LIMIT:g} with --paper)")
+    p.add_argument("--paper", action="store_true",
+                   help=f"the paper's budgets: the exact solver runs {PAPER_EXACT_TIME_LIMIT:g} s per "
+                        "patient (its Gurobi limit); about 3 h for the three patients")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR, metavar="DIR",
                    help=f"output directory (default {RESULTS_DIR})")
@@ -34,11 +49,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+DEFAULT_TIME_LIMIT = 10.0
+PAPER_EXACT_TIME_LIMIT = 3600.0
+EXACT_SOLVER = "cpsat"
+
+
+def time_limits(args: argparse.Namespace, methods: list[str]) -> dict[str, float]:
+    base = DEFAULT_TIME_LIMIT if args.time_limit is None else args.time_limit
+    exact = args.exact_time_limit
+    if exact is None:
+        exact = PAPER_EXACT_TIME_LIMIT if args.paper else base
+    return {m: (exact if m == EXACT_SOLVER else base) for m in methods}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    if args.time_limit <= 0:
-        print("compare.py: error: --time-limit must be > 0", file=sys.stderr)
-        return 2
+    for flag, v in (("--time-limit", args.time_limit), ("--exact-time-limit", args.exact_time_limit)):
+        if v is not None and not v > 0:
+            print(f"compare.py: error: {flag} must be > 0 (value: {v})", file=sys.stderr)
+            return 2
     try:
         methods = harness.check_solver_names(
             args.solvers.split(",") if args.solvers else solver_names())
@@ -47,23 +77,29 @@ def main(argv: list[str] | None = None) -> int:
     except harness.SelectionError as exc:
         print(f"compare.py: error: {exc}", file=sys.stderr)
         return 2
+    limits = time_limits(args, methods)
+    t_start = time.perf_counter()
+    wall: dict[str, float] = {}
     items = harness.load_all(paths)
     for it in items:
         if it.error:
             print(f"compare.py: error: {it.error}", file=sys.stderr)
-    df = harness.run(items, methods, time_limit=args.time_limit, seed=args.seed,
+    df = harness.run(items, methods, time_limit=limits, seed=args.seed,
                      progress=not args.no_progress)
+    wall["solve"] = time.perf_counter() - t_start
     errors: list[str] = []
-    t2 = None
+    t2 = checks = None
+    figures: list[Path] = []
     if not args.no_fmo:
-        t2, checks, errors = harness.add_plan_quality(df, items, args.out,
-                                                      progress=not args.no_progress)
+        t0 = time.perf_counter()
+        t2, checks, errors, figures = harness.add_plan_quality(df, items, args.out,
+                                                               progress=not args.no_progress)
+        wall["plan_quality"] = time.perf_counter() - t0
         for e in errors:
             print(f"compare.py: error: {e}", file=sys.stderr)
-    out = harness.write_table1(df, args.out)
+    written = [harness.write_table1(df, args.out)]
     print(harness.format_table1(df))
-    written = [out]
-    if t2 is not None and len(t2):
+    if t2 is not None and checks is not None and len(t2):
         from ckboo.plan_quality import format_table2
 
         written.append(harness.write_csv(t2, args.out / "table2.csv"))
@@ -73,10 +109,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nclinical check: {len(checks) - len(failed_checks)}/{len(checks)} constraints met"
               + "".join(f"\n  FAIL {r.instance} / {r.method}: {r.constraint} ({r.value:.2f})"
                         for r in failed_checks.itertuples()))
-    print("\nwrote " + ", ".join(str(p) for p in written))
     failed = df[df["status"] == "failed"]
-    if len(failed) or errors:
+    code = 1 if len(failed) or errors else 0
+    t0 = time.perf_counter()
+    report_figures = report.make_figures(df, items, args.out, figures)
+    wall["report_figures"] = time.perf_counter() - t0
+    wall["total"] = time.perf_counter() - t_start
+    files = [*written, *[f for fs in report_figures.values() for f in fs]]
+    names = [str(Path(f).relative_to(args.out)) for f in files] + ["report.md", "run.json"]
+    info = report.run_info(argv=argv, seed=args.seed, time_limits=limits, fmo=not args.no_fmo,
+                           wall_s=wall, files=names, exit_code=code)
+    rel = {k: [str(Path(f).relative_to(args.out)) for f in v] for k, v in report_figures.items()}
+    write_text_atomic(args.out / "report.md", report.write_report(
+        df=df, t2=t2, checks=checks, info=info, figures=rel))
+    report.remove_stale(args.out, keep=names)
+    write_text_atomic(args.out / "run.json", json.dumps(info, indent=2) + "\n")
+    print(f"\nwrote {len(names)} files to {args.out}: report.md, run.json, "
+          + ", ".join(Path(f).name for f in written) + f" and {len(names) - len(written) - 2} figures"
+          + f" ({wall['total']:.0f} s)")
+    if code:
         print(f"compare.py: {len(failed)} job(s) failed, {len(errors)} plan-quality error(s)",
               file=sys.stderr)
-        return 1
-    return 0
+    return code

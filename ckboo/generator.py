@@ -7,6 +7,9 @@ Two coordinate modes:
 - ``sphere`` (realistic, the default): beam nodes quasi-random on the part of an 800 mm sphere
   around the isocenter that a CyberKnife can reach (elevation >= 5 degrees: nothing from the
   couch side), home a perch 1200 mm out, above the patient's feet.
+- ``lattice``: the same cap and home, but the nodes on a Fibonacci lattice with a random
+  azimuthal phase, the regular layout of the phantom patients' node sets (``ckboo.nodes``);
+  the DQN trains on a mix of both (:func:`training_instance`).
 
 Per-beam structure doses come from a :class:`DoseSource` and are then augmented as in the
 paper: white Gaussian noise of zero mean and squared coefficient of variation 0.25 (standard
@@ -28,7 +31,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -36,6 +39,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ckboo.instance import FORMAT, Instance, load_instance, save_instance
+from ckboo.nodes import cap_directions
 from ckboo.paths import PATIENTS_DIR
 
 DEFAULT_K = 0.002
@@ -183,6 +187,9 @@ def _depth_to_ellipse(p: np.ndarray, d: np.ndarray, a: float, c: float) -> np.nd
     return np.where(qa > 1e-12, t, 200.0)  # along the body axis: a long, fixed path
 
 
+MODES = ("sphere", "unit", "lattice")
+
+
 @dataclass(frozen=True)
 class GeneratorConfig:
     n_beam_nodes: int = 100
@@ -193,8 +200,8 @@ class GeneratorConfig:
     cv2: float = CV2
 
     def __post_init__(self) -> None:
-        if self.mode not in ("sphere", "unit"):
-            raise ValueError(f"GeneratorConfig.mode must be 'sphere' or 'unit', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"GeneratorConfig.mode must be one of {MODES}, got {self.mode!r}")
         if not 1 <= self.n_beams <= self.n_beam_nodes:
             raise ValueError(f"GeneratorConfig: need 1 <= n_beams ({self.n_beams}) <= "
                              f"n_beam_nodes ({self.n_beam_nodes})")
@@ -227,7 +234,10 @@ def random_instance(seed: int, config: GeneratorConfig | None = None,
         coords = rng.uniform(0.0, 1.0, (n, 3))
     else:
         iso = np.zeros(3)
-        dirs = _cap_directions(rng, config.n_beam_nodes)
+        if config.mode == "lattice":
+            dirs = cap_directions(config.n_beam_nodes, MIN_ELEVATION_DEG, phase=rng.uniform(0, 2 * np.pi))
+        else:
+            dirs = _cap_directions(rng, config.n_beam_nodes)
         home = HOME_RADIUS_MM * np.array([0.0, -np.cos(np.radians(40)), np.sin(np.radians(40))])
         coords = np.vstack([home, SAD_MM * dirs])
     v = coords - iso
@@ -249,6 +259,15 @@ def random_instance(seed: int, config: GeneratorConfig | None = None,
                       "source": type(source).__name__},
     }
     return Instance.from_dict(data, source=data["name"])
+
+
+def training_instance(seed: int, lattice_fraction: float, config: GeneratorConfig | None = None
+                      ) -> Instance:
+    """A training instance: a lattice-mode one with probability ``lattice_fraction`` (drawn
+    from the seed, so reproducible), a sphere-mode one otherwise."""
+    config = config or GeneratorConfig()
+    lattice = np.random.default_rng([int(seed), 7]).random() < lattice_fraction
+    return random_instance(seed, replace(config, mode="lattice" if lattice else "sphere"))
 
 
 def instance_set(which: str, config: GeneratorConfig | None = None,
@@ -277,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", choices=["validation", "test"], required=True)
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--size", type=int, default=SET_SIZE)
-    p.add_argument("--mode", choices=["sphere", "unit"], default="sphere")
+    p.add_argument("--mode", choices=list(MODES), default="sphere")
     p.add_argument("--nodes", type=int, default=100, help="beam nodes per instance")
     p.add_argument("--n-beams", type=int, default=25)
     a = p.parse_args(argv)

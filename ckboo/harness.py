@@ -11,7 +11,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -147,14 +147,16 @@ def run_job(item: LoadedInstance, method: str, *, time_limit: float, seed: int,
     return row
 
 
-def run(items: Sequence[LoadedInstance], methods: Sequence[str], *, time_limit: float, seed: int,
-        progress: bool = True) -> pd.DataFrame:
+def run(items: Sequence[LoadedInstance], methods: Sequence[str], *,
+        time_limit: float | Mapping[str, float], seed: int, progress: bool = True) -> pd.DataFrame:
+    """Every method on every instance; ``time_limit`` is one limit or one per method."""
+    limits = time_limit if isinstance(time_limit, Mapping) else dict.fromkeys(methods, time_limit)
     jobs = [(it, m) for it in items for m in methods]
     rows = []
     bar = tqdm(jobs, desc="solving", unit="job", disable=not progress, file=sys.stderr)
     for it, m in bar:
         bar.set_postfix_str(f"{it.name} / {m}", refresh=False)
-        rows.append(run_job(it, m, time_limit=time_limit, seed=seed))
+        rows.append(run_job(it, m, time_limit=float(limits[m]), seed=seed))
     return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
 
 
@@ -169,13 +171,13 @@ def write_table1(df: pd.DataFrame, out_dir: Path) -> Path:
 
 def add_plan_quality(df: pd.DataFrame, items: Sequence[LoadedInstance], out_dir: Path, *,
                      progress: bool = True, time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL
-                     ) -> tuple[pd.DataFrame, pd.DataFrame, list[str]]:
+                     ) -> tuple[pd.DataFrame, pd.DataFrame, list[str], list[Path]]:
     """FMO for every method's beams on the patient instances; fills MU and treatment time.
 
-    Returns table 2, the clinical check and the errors (one per failed patient)."""
+    Returns table 2, the clinical check, the errors (one per failed patient) and the figures."""
     from ckboo import plan_quality as pq
 
-    t2, checks, errors = [], [], []
+    t2, checks, errors, figures = [], [], [], []
     for it in items:
         if it.instance is None or not pq.is_patient(it.name, dict(it.instance.extra)):
             continue
@@ -196,13 +198,13 @@ def add_plan_quality(df: pd.DataFrame, items: Sequence[LoadedInstance], out_dir:
                 r["arm_distance_mm"], int(r["n_nodes_visited"]), monitor_units=plan.total_mu)
         t2 += pq.table2_rows(pp)
         checks += pq.check_rows(pp)
-        pq.plot_dvh(pp, Path(out_dir))
+        figures.append(pq.plot_dvh(pp, Path(out_dir)))
         best = next((m for m in ("dqn", "cpsat", "ils", "heuristic", "random") if m in pp.plans),
                     None)
         if best is not None and "clinical" in pp.plans:
-            pq.plot_dose_wash(pp, best, Path(out_dir))
+            figures.append(pq.plot_dose_wash(pp, best, Path(out_dir)))
     return (pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
-            pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), errors)
+            pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), errors, figures)
 
 
 def _cell(v: Any, fmt: str) -> str:

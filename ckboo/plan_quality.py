@@ -22,14 +22,13 @@ import pandas as pd  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from ckboo.dvh import dvh_curve  # noqa: E402
+from ckboo.figures import method_color, save_figure  # noqa: E402
 from ckboo.fmo import FluenceOptimizer, Plan  # noqa: E402
 from ckboo.patients import OARS, PATIENTS, load_patient  # noqa: E402
 
 TABLE2_COLUMNS = ["instance", "method", "structure", "metric", "value", "unit"]
 CHECK_COLUMNS = ["instance", "method", "constraint", "limit", "value", "passed", "source"]
 DVH_STRUCTURES = ("Target", *OARS)
-METHOD_COLORS = {"clinical": "black", "cpsat": "tab:purple", "ils": "tab:green",
-                 "heuristic": "tab:orange", "random": "tab:gray", "dqn": "tab:blue"}
 
 
 @dataclass
@@ -106,7 +105,7 @@ def plot_dvh(pp: PatientPlans, out_dir: Path) -> Path:
         for method, plan in pp.plans.items():
             label = "Full plan (clinical)" if method == "clinical" else method
             ax.plot(bins, dvh_curve(plan.dose_gy[ph_rows[s]], bins), label=label,
-                    color=METHOD_COLORS.get(method), lw=1.3,
+                    color=method_color(method), lw=1.3,
                     ls="--" if method == "clinical" else "-")
         ax.set(title=s, xlabel="dose (Gy)", ylabel="volume (%)", ylim=(0, 102))
         ax.grid(alpha=0.3)
@@ -115,11 +114,7 @@ def plot_dvh(pp: PatientPlans, out_dir: Path) -> Path:
     axes.ravel()[0].legend(fontsize=8)
     fig.suptitle(f"{pp.instance}: cumulative DVH, 25-beam plans vs the full plan")
     fig.tight_layout()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"dvh_{pp.instance}.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_dir / f"dvh_{pp.instance}.png")
 
 
 def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
@@ -144,7 +139,4 @@ def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
         fig.colorbar(im, ax=ax, label="dose (Gy)")
     fig.suptitle(f"{pp.instance}: axial dose through the isocenter (>= 10 % of Rx shown)")
     fig.tight_layout()
-    path = out_dir / f"dose_wash_{pp.instance}_{method}.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_dir / f"dose_wash_{pp.instance}_{method}.png")

@@ -15,20 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Paper Table 1 as published: (patient, method, nodes visited, arm distance mm, minutes).
-# Nodes: 25 beams for every optimizer; the clinical path visits all nodes (100, 91, 104; the
-# paper's section 4.1 gives 91 for patient 2).
-PAPER_TABLE1: tuple[tuple[str, str, int, float, float], ...] = (
-    ("patient1", "DQN", 25, 5529, 35), ("patient1", "Gurobi", 25, 6350, 37),
-    ("patient1", "Heuristic", 25, 5494, 35), ("patient1", "Random", 25, 2696, 31),
-    ("patient1", "Clinical", 100, 17726, 54),
-    ("patient2", "DQN", 25, 4656, 35), ("patient2", "Gurobi", 25, 4836, 36),
-    ("patient2", "Heuristic", 25, 4128, 34), ("patient2", "Random", 25, 6730, 39),
-    ("patient2", "Clinical", 91, 12936, 51),
-    ("patient3", "DQN", 25, 4068, 30), ("patient3", "Gurobi", 25, 5851, 31),
-    ("patient3", "Heuristic", 25, 3696, 29), ("patient3", "Random", 25, 8166, 35),
-    ("patient3", "Clinical", 104, 22553, 50),
-)
+from ckboo import paper
+
+# Paper Table 1 as published (ckboo.paper): (patient, method, nodes visited, arm distance mm,
+# minutes). Nodes: 25 beams for every optimizer; the clinical path visits all nodes (100, 91,
+# 104; the paper's section 4.1 gives 91 for patient 2).
+PAPER_TABLE1: tuple[tuple[str, str, int, float, float], ...] = tuple(
+    (p, m, nodes, mm, minutes) for p, m, _obj, _exec, nodes, mm, minutes in paper.TABLE1)
 
 
 @dataclass(frozen=True)

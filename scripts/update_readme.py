@@ -1,13 +1,15 @@
-"""Regenerate the README's results section from a compare.py output (never typed by hand).
+"""Regenerate the README's results section from a compare.py output folder (never typed by hand).
 
-    python scripts/update_readme.py results/table1.csv
+    python scripts/update_readme.py results
 
-Replaces the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``.
+Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) in that folder and replaces
+the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
@@ -15,6 +17,7 @@ import pandas as pd
 
 from ckboo.atomic import write_text_atomic
 from ckboo.paths import REPO_ROOT
+from ckboo.report import limits_text
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
@@ -30,28 +33,32 @@ def table_markdown(df: pd.DataFrame) -> str:
     for name, sub in groups:
         title = name if per_instance else f"mean over {df['instance'].nunique()} instances"
         lines += [f"**{title}**", "",
-                  "| Method | Obj. | Execution time (s) | Total arm distance (mm) | Time (min) |",
-                  "|---|---:|---:|---:|---:|"]
+                  "| Method | Obj. | Execution time (s) | Total arm distance (mm) | Time (min) "
+                  "| vs clinical |", "|---|---:|---:|---:|---:|---:|"]
+        clin = sub[sub["method"] == "clinical"]["treatment_time_min"].mean()
         for m in dict.fromkeys(sub["method"]):
             r = sub[sub["method"] == m][["objective", "exec_time_s", "arm_distance_mm",
                                          "treatment_time_min"]].mean()
+            red = 100.0 * (r["treatment_time_min"] / clin - 1.0)
             lines.append(f"| {m} | {_num(r['objective'], '.3f')} | {_num(r['exec_time_s'], '.3f')} "
                          f"| {_num(r['arm_distance_mm'], ',.0f')} | "
-                         f"{_num(r['treatment_time_min'], '.1f')} |")
+                         f"{_num(r['treatment_time_min'], '.1f')} | "
+                         f"{'' if m == 'clinical' else _num(red, '+.0f') + ' %'} |")
         lines.append("")
     return "\n".join(lines)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("csv", type=Path)
-    p.add_argument("--command", default="", help="the command that produced the CSV")
+    p.add_argument("results", type=Path, help="a compare.py output folder")
     p.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
     a = p.parse_args()
-    df = pd.read_csv(a.csv)
-    body = table_markdown(df)
-    if a.command:
-        body = f"Produced by `{a.command}`:\n\n{body}"
+    df = pd.read_csv(a.results / "table1.csv")
+    info = json.loads((a.results / "run.json").read_text())
+    lim = limits_text(info["time_limits_s"])
+    body = (f"Produced by `{info['command']}` in {info['wall_s']['total']:.0f} s on "
+            f"{info['cpu']['model']} ({info['cpu']['logical_cores']} cores), commit "
+            f"`{(info['git']['commit'] or '?')[:12]}`; time limits: {lim}.\n\n{table_markdown(df)}")
     text = a.readme.read_text(encoding="utf-8")
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{a.readme}: markers {BEGIN} / {END} not found")

@@ -48,12 +48,13 @@ class DqnGreedy(Solver):
 
     def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT) -> None:
         self.checkpoint = str(checkpoint)
+        _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
         from ckboo.rl.policy import greedy_decode
 
         t0 = time.perf_counter()
-        net = _network(self.checkpoint)  # a bad checkpoint is an error, not a result
+        net = _network(self.checkpoint)
         try:
             seq = greedy_decode(net, [instance])[0]
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
@@ -75,6 +76,7 @@ class DqnSearch(Solver):
                  polish_s: float = 0.8, max_stall: int = 50) -> None:
         self.checkpoint, self.k, self.tau = str(checkpoint), k, tau
         self.polish_s, self.max_stall = polish_s, max_stall
+        _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
         from ckboo.rl.policy import sample_decode

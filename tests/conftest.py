@@ -54,3 +54,27 @@ def small_random() -> Instance:
 def write_json(path: Path, data: dict) -> Path:
     path.write_text(json.dumps(data), encoding="utf-8")
     return path
+
+
+def assert_table1_recomputable(df) -> None:
+    """Every number of a table1.csv row equals the evaluator on its instance file + sequence."""
+    import math
+
+    from ckboo.instance import load_instance
+    from ckboo.objective import evaluate
+    from ckboo.treatment_time import DEFAULT_TIME_MODEL
+
+    for _, r in df.iterrows():
+        inst = load_instance(r["instance_file"])
+        seq = [int(v) for v in r["sequence"].split()]
+        full = r["method"] != "clinical"
+        b = evaluate(inst, seq, full_length=full)
+        assert r["arm_distance_mm"] == b.arm_distance_mm
+        assert r["treatment_time_min"] == DEFAULT_TIME_MODEL.minutes(b.arm_distance_mm, len(seq))
+        if full:
+            assert (r["objective"], r["distance_term"], r["dose_term"], r["spread_term"]) == (
+                b.total, b.distance, b.dose, b.spread)
+            assert r["exec_time_s"] >= 0
+        else:  # the paper's NA: objective and time are not defined for the clinical path
+            assert math.isnan(r["objective"]) and math.isnan(r["exec_time_s"])
+            assert len(seq) == inst.n_nodes - 1

@@ -1,20 +1,29 @@
-"""Train the DQN agent (paper Algorithm 1, sections 4.2-4.3). One file, every hyperparameter below.
+"""Train the DQN agent (paper Algorithm 1, sections 4.2-4.3), from demonstrations (DQfD).
+One file, every hyperparameter below.
 
-    python -m ckboo.rl.train_dqn --minutes 25 --seed 0 --out runs/dqn
+    python -m ckboo.rl.train_dqn --minutes 30 --seed 0 --out runs/dqn
     python -m ckboo.rl.train_dqn --minutes 10 --resume runs/dqn/last.pt --out runs/dqn
 
-Each round draws ``n_envs`` fresh random instances from the generator (doses from the phantom
-patients + the paper's augmentation) and plays them side by side as tensors, one forward pass
-per step for all of them, picking actions by softmax (Boltzmann) over Q / temperature with the
-temperature annealed geometrically from exploration to exploitation. Transitions go to a
-prioritized replay (proportional, alpha; importance weights with beta annealed to 1). Targets
-are n-step returns (n = ``n_step``) bootstrapped with double DQN from a target network
-synchronized every ``target_sync`` updates; Huber loss weighted by the importance weights;
-Adam (1e-4: the paper's 4e-4 diverged here), batch 32. Every ``eval_every_s`` seconds the
-greedy policy is scored on the fixed 100 validation instances next to random (best, worst,
-mean of 50) and the heuristic; the
-checkpoint with the best validation mean is kept. At the end the best checkpoint is scored on
-the test set. Outputs in ``--out``: best.pt, last.pt, train_log.csv, summary.json, training.png.
+1. Demonstrations: ``n_demos`` fresh random instances solved by the ILS expert (stall-limited,
+   so deterministic), stored as n-step transitions (Hester et al. 2018, DQfD).
+2. Pre-training, ``pretrain_updates`` updates on the demonstrations alone: double-DQN TD loss
+   plus the large-margin loss max_a [Q(s,a) + margin (a != a_E)] - Q(s, a_E).
+3. Self-play: each round draws ``n_envs`` fresh random instances from the generator (doses
+   from the phantom patients + the paper's augmentation) and plays them side by side as
+   tensors, one forward pass per step for all of them, picking actions by softmax (Boltzmann)
+   over Q / temperature, the temperature annealed geometrically from exploration to
+   exploitation. Transitions go to a prioritized replay (proportional, alpha; importance
+   weights with beta annealed to 1). Every update uses ``batch`` replayed transitions (TD loss
+   weighted by the importance weights) and ``demo_batch`` demonstration transitions (TD +
+   margin loss).
+
+Targets are n-step returns (n = ``n_step`` = 25 = n_beams: Monte-Carlo) bootstrapped with double
+DQN from a target network synchronized every ``target_sync`` updates; Huber loss; Adam, batch 32.
+Every ``eval_every_s`` seconds the greedy policy is scored on the fixed 100 validation instances
+next to random (best, worst, mean of 50), the heuristic and the demonstrator; the checkpoint
+with the best validation mean is kept. At the end the best checkpoint is scored on the test
+set. The budget is wall-clock and includes steps 1-2. Outputs in ``--out``: best.pt, last.pt,
+train_log.csv, summary.json, training.png.
 """
 
 from __future__ import annotations
@@ -31,9 +40,12 @@ from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers the baselines)
 from ckboo.atomic import write_text_atomic
-from ckboo.generator import instance_set, random_instance
+from ckboo.figures import plot_training
+from ckboo.generator import instance_set, random_instance, training_instance
+from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
+from ckboo.rl.demonstrations import expert_sequence, make_demonstrations, margin_loss
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
@@ -53,11 +65,11 @@ class Args:
     ffn: int = 128
     residual: bool = True
     reward_scale: float = 0.1  # the paper's gamma: rewards near zero
-    correction: float = 0.05  # bound of the learned correction to the greedy step cost
+    correction: float = 0.1  # bound of the learned correction to the greedy step cost
     # learning
-    lr: float = 1e-4  # the paper's 4e-4 diverged here within 2 minutes (val 12.1 -> 48)
+    lr: float = 2e-4  # the paper's 4e-4 diverged here in plain DQN within 2 minutes (12.1 -> 48)
     batch: int = 32
-    n_step: int = 5
+    n_step: int = 25  # = n_beams: Monte-Carlo returns
     target_sync: int = 100  # updates
     updates_per_round: int = 25
     grad_clip: float = 5.0
@@ -70,10 +82,21 @@ class Args:
     instance_slots: int = 512  # instances kept for replayed transitions
     alpha: float = 0.6
     beta_start: float = 0.4
+    # demonstrations (DQfD): expert ILS trajectories, a large-margin loss on the expert's
+    # actions beside the TD loss, and a pre-training phase on them alone (0 demos: plain DQN)
+    n_demos: int = 4000
+    demo_max_stall: int = 20  # ILS stopping rule: ~0.1 s per 100-node instance, deterministic
+    demo_batch: int = 32  # demonstration transitions in every update, beside ``batch`` own ones
+    margin: float = 0.01  # scaled reward units: about a fifth of one step cost
+    margin_weight: float = 1.0
+    pretrain_updates: int = 3000  # the validation mean plateaus after ~2500 (8000 measured)
+    workers: int = 2  # processes for the demonstrations
     # evaluation
     eval_every_s: float = 90.0
     val_size: int = 100
     train_seed_base: int = 10_000_000  # training instances never collide with val/test seeds
+    lattice_fraction: float = 0.5  # share of training instances with lattice node sets (as the
+    # patients have); the rest, like validation and test, quasi-random on the cap
 
 
 class InstanceStore:
@@ -108,37 +131,39 @@ class InstanceStore:
                                self.feats[t], self.home[t], self.n_beams, self.ret[t])
 
 
-def baselines(val) -> dict[str, float]:
+def baselines(val, expert_max_stall: int) -> dict[str, float]:
     rnd = [make_solver("random").solve(i, time_limit=10, seed=0).extras for i in val]
     heur = [make_solver("heuristic").solve(i, time_limit=10, seed=0).objective for i in val]
+    expert = [evaluate(i, expert_sequence(i, expert_max_stall)).total for i in val]
     return {"heuristic": float(np.mean(heur)), "random_best": float(np.mean([r["best"] for r in rnd])),
             "random_worst": float(np.mean([r["worst"] for r in rnd])),
-            "random_mean": float(np.mean([r["mean"] for r in rnd]))}
+            "random_mean": float(np.mean([r["mean"] for r in rnd])), "expert": float(np.mean(expert))}
 
 
-def plot_log(log: list[dict], base: dict, path: Path) -> None:
-    import matplotlib
+TRANSITION_FIELDS = ("slot", "prefix", "t", "action", "ret", "t_next")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    ep = [r["episodes"] for r in log]
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.fill_between([0, max(ep + [1])], base["random_best"], base["random_worst"], color="tab:gray",
-                    alpha=0.25, label="random: best to worst of 50")
-    ax.axhline(base["random_mean"], color="tab:gray", lw=1, ls=":", label="random: mean of 50")
-    ax.axhline(base["heuristic"], color="tab:orange", lw=1.5, label="heuristic")
-    if "ils" in base:
-        ax.axhline(base["ils"], color="tab:green", lw=1.5, ls="--", label="ILS (near-optimal)")
-    ax.plot(ep, [r["val_mean"] for r in log], "o-", color="tab:blue", ms=3, label="DQN (greedy)")
-    ax.set_yscale("log")  # the random band spans an order of magnitude above the other lines
-    ax.set(xlabel="training episodes", ylabel="mean validation objective (log scale, lower is better)",
-           title="Validation objective during training (paper Figure 4 analog)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def transitions(slots: np.ndarray, seq: np.ndarray, rewards: np.ndarray, n_step: int) -> list[dict]:
+    """The n-step transitions of whole episodes (one row of ``seq``/``rewards`` each)."""
+    B, N = seq.shape
+    out = []
+    for t in range(N):
+        t_next = min(t + n_step, N)
+        out.append({"slot": slots, "prefix": seq, "t": np.full(B, t), "action": seq[:, t],
+                    "ret": rewards[:, t:t_next].sum(axis=1).astype(np.float32),
+                    "t_next": np.full(B, t_next)})
+    return out
+
+
+def cat_tensors(a: InstanceTensors, b: InstanceTensors) -> InstanceTensors:
+    return InstanceTensors(*(torch.cat([x, y]) for x, y in (
+        (a.dist, b.dist), (a.score, b.score), (a.spread, b.spread), (a.cos, b.cos),
+        (a.node_feats, b.node_feats), (a.home, b.home))), a.n_beams, torch.cat([a.return_home,
+                                                                               b.return_home]))
+
+
+def cat_batches(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([a[k], b[k]]) for k in TRANSITION_FIELDS}
 
 
 def train(a: Args) -> dict:
@@ -161,26 +186,89 @@ def train(a: Args) -> dict:
     target = QNetwork(cfg)
     target.load_state_dict(net.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=a.lr)
+    t0 = time.perf_counter()
+    budget = a.minutes * 60.0
     val = list(instance_set("validation", size=a.val_size))
-    base = baselines(val)
+    base = baselines(val, a.demo_max_stall)
     probe = random_instance(a.train_seed_base)
     n, N = probe.n_nodes, probe.n_beams
     store = InstanceStore(a.instance_slots, n)
     replay = PrioritizedReplay(a.buffer, {
         "slot": ((), np.int64), "prefix": ((N,), np.int64), "t": ((), np.int64),
         "action": ((), np.int64), "ret": ((), np.float32), "t_next": ((), np.int64)}, alpha=a.alpha)
+    # ---- demonstrations: expert trajectories on their own instances (seeds apart from episodes) ----
+    demo_seeds = [a.train_seed_base + a.seed * 1_000_000 + 900_000 + k for k in range(a.n_demos)]
+    demos = (make_demonstrations(demo_seeds, a.demo_max_stall, a.workers,
+                                 lattice_fraction=a.lattice_fraction) if a.n_demos else [])
+    demo_store = InstanceStore(max(1, a.n_demos), n)
+    demo_rows: list[dict] = []
+    for s0 in range(0, len(demos), a.n_envs):
+        chunk = demos[s0:s0 + a.n_envs]
+        d = stack_instances([training_instance(x.seed, a.lattice_fraction) for x in chunk])
+        slots = demo_store.put(d)
+        env = BatchEnv(d, reward_scale=a.reward_scale)
+        seq = torch.tensor([x.sequence for x in chunk])
+        r = torch.stack([env.step(seq[:, t]) for t in range(N)], dim=1)
+        demo_rows += transitions(slots, seq.numpy(), r.numpy(), a.n_step)
+    demo_data = ({k: np.concatenate([row[k] for row in demo_rows]) for k in TRANSITION_FIELDS}
+                 if demo_rows else {})
+    n_demo_tr = len(demo_data["t"]) if demo_rows else 0
+    demo_mean = float(np.mean([x.objective for x in demos])) if demos else float("nan")
     best = min([r["val_mean"] for r in log], default=float("inf"))
-    budget = a.minutes * 60.0
-    t0 = time.perf_counter()
     last_eval = -1e9
     bar = tqdm(total=int(budget), desc="training", unit="s")
     loss_val = float("nan")
+    pretrain_left = a.pretrain_updates if (demos and not a.resume) else 0
 
     def evaluate_now() -> float:
         net.eval()
         v = float(objective_of(val, greedy_decode(net, val)).mean())
         net.train()
         return v
+
+    def learn(beta: float, own: bool) -> float:
+        """One update: TD on own (PER) transitions and on demonstrations, margin on the latter."""
+        nonlocal updates
+        parts: list[tuple[InstanceTensors, dict]] = []
+        idx = w = None
+        if own:
+            idx, b, w = replay.sample(rng, a.batch, beta)
+            parts.append((store.get(b["slot"]), b))
+        if n_demo_tr:
+            k = rng.integers(0, n_demo_tr, a.demo_batch)
+            parts.append((demo_store.get(demo_data["slot"][k]), {f: v[k] for f, v in demo_data.items()}))
+        d_b, b = parts[0]
+        for d2, b2 in parts[1:]:
+            d_b, b = cat_tensors(d_b, d2), cat_batches(b, b2)
+        weights = torch.ones(len(b["t"]))
+        if own:
+            weights[:a.batch] = torch.as_tensor(w)
+        prefix = torch.as_tensor(b["prefix"])
+        q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"])))
+        act = torch.as_tensor(b["action"])
+        q = q_all.gather(1, act[:, None]).squeeze(1)
+        with torch.no_grad():
+            tn = torch.as_tensor(b["t_next"])
+            done = tn >= N
+            s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1))
+            a2 = net(s2).argmax(1)
+            q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
+            y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
+        td = q - y
+        loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
+        if n_demo_tr:
+            m = len(b["t"]) - a.demo_batch
+            loss = loss + a.margin_weight * margin_loss(q_all[m:], act[m:], a.margin).mean()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), a.grad_clip)
+        opt.step()
+        if own:
+            replay.update_priorities(idx, td[:a.batch].detach().numpy())
+        updates += 1
+        if updates % a.target_sync == 0:
+            target.load_state_dict(net.state_dict())
+        return float(loss.detach())
 
     while True:
         elapsed = time.perf_counter() - t0
@@ -189,7 +277,8 @@ def train(a: Args) -> dict:
             last_eval = elapsed
             v = evaluate_now()
             log.append({"time_s": round(elapsed, 1), "episodes": episodes, "updates": updates,
-                        "val_mean": v, "loss": loss_val})
+                        "val_mean": v, "loss": loss_val,
+                        "phase": "pretrain" if pretrain_left > 0 else "self-play"})
             extra = {"episodes": episodes, "updates": updates, "log": log, "args": asdict(a),
                      "baselines": base}
             if v < best:
@@ -200,53 +289,30 @@ def train(a: Args) -> dict:
                             heuristic=f"{base['heuristic']:.3f}")
             if progress >= 1.0:
                 break
-        # ---- play a round of episodes side by side ----
-        tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
-        seeds = a.train_seed_base + a.seed * 1_000_000 + episodes + np.arange(a.n_envs)
-        d = stack_instances([random_instance(int(s)) for s in seeds])
-        slots = store.put(d)
-        env = BatchEnv(d, reward_scale=a.reward_scale)
-        rewards = torch.zeros(a.n_envs, N, dtype=torch.float64)
-        with torch.no_grad():
-            while not env.done:
-                t = env.t
-                act = softmax_actions(net(env.state()), tau, g)
-                rewards[:, t] = env.step(act)
-        episodes += a.n_envs
-        seq = env.sequence.numpy()
-        r = rewards.numpy()
-        for t in range(N):
-            t_next = min(t + a.n_step, N)
-            replay.add(slot=slots, prefix=seq, t=np.full(a.n_envs, t), action=seq[:, t],
-                       ret=r[:, t:t_next].sum(axis=1).astype(np.float32),
-                       t_next=np.full(a.n_envs, t_next))
-        # ---- learn ----
         beta = a.beta_start + (1.0 - a.beta_start) * progress
-        for _ in range(a.updates_per_round):
-            idx, b, w = replay.sample(rng, a.batch, beta)
-            d_b = store.get(b["slot"])
-            prefix = torch.as_tensor(b["prefix"])
-            s = State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"]))
-            q = net(s).gather(1, torch.as_tensor(b["action"])[:, None]).squeeze(1)
+        if pretrain_left > 0:  # ---- pre-training on the demonstrations alone ----
+            for _ in range(min(pretrain_left, a.updates_per_round)):
+                loss_val = learn(beta, own=False)
+            pretrain_left -= a.updates_per_round
+        else:
+            # ---- play a round of episodes side by side ----
+            tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
+            seeds = a.train_seed_base + a.seed * 1_000_000 + episodes + np.arange(a.n_envs)
+            d = stack_instances([training_instance(int(s), a.lattice_fraction) for s in seeds])
+            slots = store.put(d)
+            env = BatchEnv(d, reward_scale=a.reward_scale)
+            rewards = torch.zeros(a.n_envs, N, dtype=torch.float64)
             with torch.no_grad():
-                tn = torch.as_tensor(b["t_next"])
-                done = tn >= N
-                s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1))
-                a2 = net(s2).argmax(1)
-                q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
-                y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
-            td = q - y
-            loss = (torch.as_tensor(w) * torch.nn.functional.smooth_l1_loss(q, y, reduction="none",
-                                                                            beta=0.1)).mean()
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), a.grad_clip)
-            opt.step()
-            replay.update_priorities(idx, td.detach().numpy())
-            updates += 1
-            loss_val = float(loss.detach())
-            if updates % a.target_sync == 0:
-                target.load_state_dict(net.state_dict())
+                while not env.done:
+                    t = env.t
+                    act = softmax_actions(net(env.state()), tau, g)
+                    rewards[:, t] = env.step(act)
+            episodes += a.n_envs
+            for row in transitions(slots, env.sequence.numpy(), rewards.numpy(), a.n_step):
+                replay.add(**row)
+            # ---- learn ----
+            for _ in range(a.updates_per_round):
+                loss_val = learn(beta, own=True)
         bar.n = int(min(budget, time.perf_counter() - t0))
         bar.refresh()
     bar.close()
@@ -254,16 +320,18 @@ def train(a: Args) -> dict:
     best_net, meta = load_checkpoint(out / "best.pt")
     test = list(instance_set("test", size=a.val_size))
     test_dqn = float(objective_of(test, greedy_decode(best_net, test)).mean())
-    test_base = baselines(test)
+    test_base = baselines(test, a.demo_max_stall)
     summary = {"best_val_mean": meta["val_mean"], "best_episodes": meta["episodes"],
                "episodes": episodes, "updates": updates, "minutes": a.minutes,
+               "demonstrations": len(demos), "demonstration_mean": demo_mean,
                "validation_baselines": base, "test_dqn_mean": test_dqn, "test_baselines": test_base,
                "args": asdict(a), "torch": torch.__version__}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    lines = ["time_s,episodes,updates,val_mean,loss"] + [
-        f"{r['time_s']},{r['episodes']},{r['updates']},{r['val_mean']:.6f},{r['loss']:.6g}" for r in log]
+    lines = ["time_s,episodes,updates,val_mean,loss,phase"] + [
+        f"{r['time_s']},{r['episodes']},{r['updates']},{r['val_mean']:.6f},{r['loss']:.6g},"
+        f"{r.get('phase', 'self-play')}" for r in log]
     write_text_atomic(out / "train_log.csv", "\n".join(lines) + "\n")
-    plot_log(log, base, out / "training.png")
+    plot_training(log, base, out / "training.png")
     return summary
 
 

@@ -1,4 +1,3 @@
-import math
 
 import pandas as pd
 import pytest
@@ -6,11 +5,8 @@ import pytest
 from ckboo import harness, registry
 from ckboo.cli import main
 from ckboo.generator import GeneratorConfig, write_set
-from ckboo.instance import load_instance
-from ckboo.objective import evaluate
 from ckboo.registry import Solver
-from ckboo.treatment_time import DEFAULT_TIME_MODEL
-from tests.conftest import tiny_dict, write_json
+from tests.conftest import assert_table1_recomputable, tiny_dict, write_json
 
 
 @pytest.fixture
@@ -38,20 +34,7 @@ def test_cli_writes_recomputable_table1(inst_dir, tmp_path, capsys):
                 "status", "seed", "bound", "gap"):
         assert col in df.columns
     assert len(df) == 3 * 3 and set(df["method"]) == {"random", "heuristic", "clinical"}
-    for _, r in df.iterrows():
-        inst = load_instance(r["instance_file"])
-        seq = [int(v) for v in r["sequence"].split()]
-        full = r["method"] != "clinical"
-        b = evaluate(inst, seq, full_length=full)
-        assert r["arm_distance_mm"] == b.arm_distance_mm
-        assert r["treatment_time_min"] == DEFAULT_TIME_MODEL.minutes(b.arm_distance_mm, len(seq))
-        if full:
-            assert (r["objective"], r["distance_term"], r["dose_term"], r["spread_term"]) == (
-                b.total, b.distance, b.dose, b.spread)
-            assert r["exec_time_s"] >= 0
-        else:  # the paper's NA: objective and time are not defined for the clinical path
-            assert math.isnan(r["objective"]) and math.isnan(r["exec_time_s"])
-            assert len(seq) == inst.n_nodes - 1
+    assert_table1_recomputable(df)
 
 
 def test_same_seed_same_numbers_and_clean_rerun(inst_dir, tmp_path, capsys):
@@ -63,7 +46,8 @@ def test_same_seed_same_numbers_and_clean_rerun(inst_dir, tmp_path, capsys):
     second = pd.read_csv(out / "table1.csv")
     cols = ["instance", "method", "objective", "arm_distance_mm", "sequence"]
     pd.testing.assert_frame_equal(first[cols], second[cols])
-    assert sorted(p.name for p in out.iterdir()) == ["table1.csv"]  # no temp files left
+    # no temp files left
+    assert sorted(p.name for p in out.iterdir()) == ["report.md", "run.json", "table1.csv"]
 
 
 def test_unknown_names_are_clear_errors(inst_dir, tmp_path, capsys):

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+import solvers  # noqa: F401
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.objective import evaluate
+from ckboo.registry import make_solver
 from ckboo.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ckboo.rl.env import BatchEnv, BooEnv, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
@@ -128,7 +130,8 @@ def test_tiny_training_run_learns_and_checkpoints(tmp_path):
 
     s = train(Args(minutes=0.25, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
                    updates_per_round=10, eval_every_s=5.0, val_size=5, buffer=2000,
-                   instance_slots=64))
+                   instance_slots=64, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1))
+    assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
     assert s["episodes"] > 0 and s["updates"] > 0
     for f in ("best.pt", "last.pt", "train_log.csv", "summary.json", "training.png"):
         assert (tmp_path / f).exists()
@@ -161,3 +164,56 @@ def test_td_updates_decrease_the_loss_on_a_fixed_batch():
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.2 * losses[0]
+
+
+def test_margin_loss_is_zero_only_when_the_expert_leads_by_the_margin():
+    from ckboo.rl.demonstrations import margin_loss
+
+    q = torch.tensor([[1.0, 0.5, float("-inf")], [1.0, 0.995, 0.0]])
+    loss = margin_loss(q, torch.tensor([0, 0]), margin=0.01)
+    assert loss[0] == 0.0  # leads by 0.5 > margin; the masked action never counts
+    assert loss[1] == pytest.approx(0.005)
+    assert margin_loss(q, torch.tensor([1, 1]), 0.01)[0] == pytest.approx(0.51)
+
+
+def test_demonstrations_are_deterministic_and_evaluated():
+    from ckboo.objective import evaluate
+    from ckboo.rl.demonstrations import make_demonstrations
+
+    cfg_seeds = [5, 6, 7]
+    a = make_demonstrations(cfg_seeds, max_stall=3, workers=1, progress=False)
+    b = make_demonstrations(cfg_seeds, max_stall=3, workers=2, progress=False)
+    assert a == b and [d.seed for d in a] == cfg_seeds
+    for d in a:
+        inst = random_instance(d.seed)
+        assert evaluate(inst, list(d.sequence)).total == d.objective
+        heur = make_solver("heuristic").solve(inst, time_limit=5, seed=0).objective
+        assert d.objective < heur  # the expert is worth imitating
+
+
+def test_margin_loss_training_imitates_the_expert():
+    from ckboo.rl.demonstrations import margin_loss
+    from solvers.ils import ils_sequence
+
+    torch.manual_seed(0)
+    cfg = GeneratorConfig(n_beam_nodes=20, n_beams=5)
+    insts = [random_instance(s, cfg) for s in range(8)]
+    seqs = torch.tensor([ils_sequence(i, time_limit=5, seed=0, max_stall=5)[0] for i in insts])
+    rows = torch.arange(8).repeat_interleave(5)
+    t = torch.arange(5).repeat(8)
+    s = State.from_prefixes(stack_instances([insts[i] for i in rows.tolist()]), seqs[rows], t)
+    a = seqs[rows, t]
+    net = QNetwork(ModelConfig(dim=16, heads=2, layers=1, ffn=32, residual=False))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+
+    def agreement() -> float:
+        with torch.no_grad():
+            return float((net(s).argmax(1) == a).float().mean())
+
+    before = agreement()
+    for _ in range(150):
+        loss = margin_loss(net(s), a, 0.05).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert agreement() >= 0.9 > before

@@ -1,0 +1,347 @@
+"""The reproduction report: ``results/report.md`` (our tables beside the paper's published values,
+the derived comparisons, figures, one generated paragraph per patient) and ``results/run.json``
+(what ran where: versions, commit, CPU, seed, limits, wall times, the files written).
+
+Every number in the report is read from the harness's tables (``table1.csv``, ``table2.csv``,
+``clinical_check.csv``), which are themselves recomputable from the exported sequences; the
+paper's values come from :mod:`ckboo.paper` and are labelled with the table they are copied from.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from ckboo import paper
+from ckboo.paths import REPO_ROOT
+
+PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
+            "matplotlib", "tqdm")
+OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
+EXACT = "cpsat"
+PRIMARY = "dqn"
+
+
+def _num(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return na
+    return format(v, fmt)
+
+
+def _pct(v: float) -> str:
+    return "NA" if v is None or math.isnan(v) else f"{v:+.1f} %"
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def git_state() -> dict[str, Any]:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+    try:
+        return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain",
+                                                                      "--untracked-files=no"))}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def run_info(*, argv: Sequence[str], seed: int, time_limits: Mapping[str, float], fmo: bool,
+             wall_s: Mapping[str, float], files: Sequence[str], exit_code: int) -> dict[str, Any]:
+    versions = {"python": platform.python_version()}
+    for pkg in PACKAGES:
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {"command": " ".join(["python compare.py", *argv]), "seed": seed,
+            "time_limits_s": dict(time_limits), "fmo": fmo, "git": git_state(), "versions": versions,
+            "cpu": {"model": cpu_model(), "logical_cores": os.cpu_count(),
+                    "platform": platform.platform()},
+            "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
+            "files": sorted(files), "python_executable": sys.executable}
+
+
+# ---------------------------------------------------------------- derived numbers
+def _rows(df: pd.DataFrame, instance: str) -> pd.DataFrame:
+    return df[df["instance"] == instance]
+
+
+def _value(df: pd.DataFrame, instance: str, method: str, col: str) -> float:
+    r = df[(df["instance"] == instance) & (df["method"] == method) & (df["sequence"] != "")]
+    return float(r[col].iloc[0]) if len(r) else math.nan
+
+
+def time_reduction_pct(df: pd.DataFrame, instance: str, method: str) -> float:
+    clin = _value(df, instance, "clinical", "treatment_time_min")
+    return 100.0 * (1.0 - _value(df, instance, method, "treatment_time_min") / clin)
+
+
+def objective_vs_exact_pct(df: pd.DataFrame, instance: str, method: str) -> float:
+    return 100.0 * (_value(df, instance, method, "objective") / _value(df, instance, EXACT, "objective")
+                    - 1.0)
+
+
+# ---------------------------------------------------------------- markdown pieces
+def limits_text(limits: Mapping[str, float]) -> str:
+    """'10 s per solver' or '10 s per solver, cpsat 3600 s': the common limit and the exceptions."""
+    if not limits:
+        return "none"
+    vals = list(limits.values())
+    common = max(set(vals), key=vals.count)
+    rest = [f"{k} {v:g} s" for k, v in limits.items() if v != common]
+    return ", ".join([f"{common:g} s per solver", *rest])
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "r") -> list[str]:
+    out = ["| " + " | ".join(header) + " |",
+           "|" + "|".join([":--"] + [("--:" if align == "r" else ":--")] * (len(header) - 1)) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
+    header = ["Method", "Obj.", "Exec. time (s)", "Arm distance (mm)", "Time (min)", "Status",
+              "paper Obj.", "paper exec. (s)", "paper arm (mm)", "paper time (min)"]
+    rows = []
+    for _, r in _rows(df, instance).iterrows():
+        p = paper.table1(instance, r["method"]) or {}
+        status = r["status"] + (f": {r['error']}" if isinstance(r["error"], str) and r["error"] else "")
+        rows.append([f"{r['method']}" + (f" ({paper.PAPER_METHOD[r['method']]})"
+                                         if r["method"] in paper.PAPER_METHOD else ""),
+                     _num(r["objective"], ".3f"), _num(r["exec_time_s"], ".3f"),
+                     _num(r["arm_distance_mm"], ",.0f"), _num(r["treatment_time_min"], ".1f"), status,
+                     _num(p.get("objective"), ".2f", "–"), _num(p.get("exec_time_s"), ".2f", "–"),
+                     _num(p.get("arm_distance_mm"), ",.0f", "–"),
+                     _num(p.get("treatment_time_min"), ".0f", "–")])
+    return _table(header, rows)
+
+
+def derived_md(df: pd.DataFrame, instance: str) -> list[str]:
+    header = ["Method", "time vs clinical", "paper", f"objective vs exact ({EXACT})", "paper (vs Gurobi)"]
+    rows = []
+    for m in _rows(df, instance)["method"]:
+        if m == "clinical":
+            continue
+        rows.append([m, _pct(-time_reduction_pct(df, instance, m)),
+                     _pct(-paper.time_reduction_pct(instance, m)),
+                     _pct(objective_vs_exact_pct(df, instance, m)),
+                     _pct(paper.objective_vs_exact_pct(instance, m))])
+    return _table(header, rows)
+
+
+def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[str]:
+    sub = t2[(t2["instance"] == instance) & (t2["structure"] != "Plan")]
+    src = paper.TABLE2_SOURCE.get(instance, "")
+    header = ["Structure", "Metric"]
+    cols: list[tuple[str, bool]] = []
+    for m in methods:
+        if m not in set(sub["method"]):
+            continue
+        cols.append((m, False))
+        header.append(m if m != "clinical" else "clinical (full plan)")
+        if m in paper.PAPER_PLAN:
+            cols.append((m, True))
+            header.append(f"paper {paper.PAPER_PLAN[m]}")
+    rows = []
+    structures = ["Target", *[s for s in OAR_ORDER if s in set(sub["structure"])]]
+    for s in structures:
+        for metric in (["D95", "D98", "Dmax", "Dmean"] if s == "Target" else ["Dmax", "Dmean", "V20Gy"]):
+            cells = sub[(sub["structure"] == s) & (sub["metric"] == metric)].set_index("method")["value"]
+            if not len(cells):
+                continue
+            unit = "%" if metric.startswith("V") else "Gy"
+            row = [s, f"{metric} ({unit})"]
+            for m, is_paper in cols:
+                if is_paper:
+                    row.append(_num(paper.table2_value(instance, m, s, metric), ".2f", "–"))
+                else:
+                    row.append(_num(float(cells.get(m, math.nan)), ".2f"))
+            rows.append(row)
+    return [f"Paper values from its {src} (real CT patient; ours: phantom)."] + [""] + _table(header, rows)
+
+
+def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> str:
+    """A generated summary of one patient: reductions, objective vs exact, the clinical check."""
+    parts = []
+    clin = _value(df, instance, "clinical", "treatment_time_min")
+    n_nodes = _value(df, instance, "clinical", "n_nodes_visited")
+    t = _value(df, instance, PRIMARY, "treatment_time_min")
+    if not math.isnan(t) and not math.isnan(clin):
+        parts.append(f"On {instance}, the {PRIMARY} plan delivers 25 beams in {t:.1f} min against "
+                     f"{clin:.1f} min for the clinical path over all {int(n_nodes)} nodes, a "
+                     f"{time_reduction_pct(df, instance, PRIMARY):.0f} % reduction (paper: "
+                     f"{paper.STATED_TIME_REDUCTION_PCT.get(instance, math.nan)} %).")
+    elif math.isnan(t):
+        parts.append(f"On {instance}, the {PRIMARY} solver produced no plan.")
+    solved = _rows(df, instance)
+    solved = solved[(solved["sequence"] != "") & solved["objective"].notna()]
+    if len(solved):
+        best = solved.loc[solved["objective"].idxmin()]
+        tied = sorted(solved[solved["objective"] <= best["objective"] + 1e-9]["method"])
+        parts.append(f"The lowest objective, {best['objective']:.3f}, comes from {', '.join(tied)} "
+                     f"({best['treatment_time_min']:.1f} min, "
+                     f"{time_reduction_pct(df, instance, best['method']):.0f} % shorter than clinical).")
+    ex = _value(df, instance, EXACT, "objective")
+    if not math.isnan(ex):
+        gap = _value(df, instance, EXACT, "gap")
+        parts.append(f"{PRIMARY}'s objective is {objective_vs_exact_pct(df, instance, PRIMARY):.1f} % above "
+                     f"the exact solver's {ex:.3f} ({EXACT}, proven gap "
+                     f"{_num(100 * gap, '.1f')} %; paper: DQN "
+                     f"{paper.objective_vs_exact_pct(instance, 'dqn'):.0f} % above Gurobi).")
+    if checks is not None and len(checks[checks["instance"] == instance]):
+        c = checks[checks["instance"] == instance]
+        bad = c[~c["passed"].astype(bool)]
+        if len(bad):
+            parts.append(f"{len(bad)} of {len(c)} clinical constraints failed: " + "; ".join(
+                f"{r.method}: {r.constraint} ({r.value:.2f})" for r in bad.itertuples()) + ".")
+        else:
+            parts.append(f"Every clinical constraint held for every plan ({len(c)} checks, "
+                         f"{c['method'].nunique()} plans).")
+    else:
+        parts.append("Plan quality was not computed in this run (--no-fmo).")
+    failed = _rows(df, instance)
+    failed = failed[failed["status"] == "failed"]
+    if len(failed):
+        parts.append("Failed: " + "; ".join(f"{r.method} ({r.error})" for r in failed.itertuples()) + ".")
+    return " ".join(parts)
+
+
+def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFrame | None,
+                 info: Mapping[str, Any], figures: Mapping[str, list[str]]) -> str:
+    """Markdown text of the report (written by the caller, atomically)."""
+    instances = list(dict.fromkeys(df["instance"]))
+    methods = list(dict.fromkeys(df["method"]))
+    lim = limits_text(info["time_limits_s"])
+    L = ["# ckboo reproduction report", "",
+         f"Command: `{info['command']}` · seed {info['seed']} · time limits: {lim} · "
+         f"commit `{(info['git'].get('commit') or 'unknown')[:12]}`"
+         + (" (uncommitted changes)" if info["git"].get("dirty") else "")
+         + f" · {info['cpu']['model']} ({info['cpu']['logical_cores']} logical cores) · "
+           f"total wall time {info['wall_s'].get('total', math.nan):.0f} s. Details: `run.json`.", "",
+         "Our patients are phantoms with a pencil-beam dose engine, the paper's are CHUM CT cases "
+         "planned in a clinical system, so absolute values differ; the comparisons meant to transfer "
+         "are the reduction of treatment time against the clinical path and the objective against "
+         "the exact solver. The paper's DQN is `dqn` (greedy decoding); its Gurobi MIQP is our "
+         "CP-SAT model `cpsat`; `ils`, `dqn-search` and `heuristic-ls` go beyond the paper. "
+         "Objectives are comparable within a patient only (our dose score and spread penalty "
+         "K differ from the paper's).", ""]
+    L += ["## Summary per patient", ""]
+    for inst in instances:
+        L += [f"- **{inst}.** {paragraph(df, checks, inst)}"]
+    L += ["", "## Table 1: objective, execution time, arm distance, treatment time", "",
+          "Paper values copied from its Table 1.", ""]
+    for inst in instances:
+        L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
+        ex_gap = _value(df, inst, EXACT, "gap")
+        L += ["Derived: treatment time and objective relative to the clinical path and the exact "
+              f"solver (negative = shorter/lower). Exact solver's proven gap: {_num(100 * ex_gap, '.1f')} %"
+              f" (bound {_num(_value(df, inst, EXACT, 'bound'), '.3f')}).", ""] + derived_md(df, inst) + [""]
+    L += ["## Table 2: dose-volume parameters", ""]
+    if t2 is None or not len(t2):
+        L += ["Not computed in this run (`--no-fmo`).", ""]
+    else:
+        for inst in instances:
+            if len(t2[t2["instance"] == inst]):
+                L += [f"### {inst}", ""] + table2_md(t2, inst, methods) + [""]
+    L += ["## Figures", ""]
+    for title, files in figures.items():
+        if files:
+            L += [f"### {title}", ""] + [f"![{Path(f).stem}]({f})" for f in files] + [""]
+    return "\n".join(L) + "\n"
+
+
+# ---------------------------------------------------------------- figures and the output folder
+FIGURE_TITLES = {
+    "dvh": "Figure 3 analog: cumulative DVH per patient, 25-beam plans vs the full plan",
+    "training": "Figure 4 analog: validation objective during training (shipped checkpoint's log)",
+    "trajectory": "Figure 5 analog: DQN trajectory vs the clinical path on the node sphere",
+    "dose_wash": "Figure A3 analog: axial dose wash, DQN plan vs the full plan",
+}
+MAX_TRAJECTORY_FIGURES = 12
+
+
+def best_known_validation(path: Path | None = None) -> float | None:
+    """Mean best-known objective of the validation set (``scripts/best_known.py``), if computed."""
+    from ckboo.paths import INSTANCES_DIR
+
+    p = path or INSTANCES_DIR / "validation" / "best_known.csv"
+    if not p.is_file():
+        return None
+    return float(pd.read_csv(p)["objective"].mean())
+
+
+def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:
+    import json
+
+    from ckboo.figures import plot_training
+
+    log_p, sum_p = checkpoint_dir / "train_log.csv", checkpoint_dir / "summary.json"
+    if not (log_p.is_file() and sum_p.is_file()):
+        return None
+    log = pd.read_csv(log_p).to_dict("records")
+    base = json.loads(sum_p.read_text())["validation_baselines"]
+    return plot_training(log, base, out_dir / "training.png", best_known=best_known_validation())
+
+
+def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_figures: Sequence[Path]
+                 ) -> dict[str, list[Path]]:
+    """The report's figures by kind: the plan-quality ones already drawn, plus the training
+    curve (when ``dqn`` ran) and one trajectory figure per instance with dqn and clinical paths."""
+    from ckboo.figures import plot_trajectories
+
+    figs: dict[str, list[Path]] = {k: [] for k in FIGURE_TITLES}
+    figs["dvh"] = [p for p in plan_figures if p.name.startswith("dvh_")]
+    figs["dose_wash"] = [p for p in plan_figures if p.name.startswith("dose_wash_")]
+    if PRIMARY in set(df["method"]):
+        from solvers.dqn import DEFAULT_CHECKPOINT
+
+        p = training_figure(out_dir, DEFAULT_CHECKPOINT.parent)
+        figs["training"] = [p] if p is not None else []
+    for it in items[:MAX_TRAJECTORY_FIGURES]:
+        if it.instance is None:
+            continue
+        rows = df[(df["instance"] == it.name) & (df["sequence"] != "")
+                  & df["method"].isin([PRIMARY, "clinical"])]
+        seqs = {r["method"]: [int(v) for v in r["sequence"].split()] for _, r in rows.iterrows()}
+        if PRIMARY in seqs:
+            seqs = dict(sorted(seqs.items(), key=lambda kv: kv[0] != "clinical"))  # DQN drawn on top
+            figs["trajectory"].append(plot_trajectories(it.instance, seqs,
+                                                        out_dir / f"trajectory_{it.name}.png"))
+    return {FIGURE_TITLES[k]: v for k, v in figs.items()}
+
+
+def remove_stale(out_dir: Path, keep: Sequence[str]) -> list[Path]:
+    """Delete the files the previous run in ``out_dir`` listed in its run.json that this run did
+    not write again (e.g. a dose wash of a method no longer run). Nothing else is touched."""
+    import json
+
+    prev = out_dir / "run.json"
+    try:
+        listed = json.loads(prev.read_text()).get("files", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    root = out_dir.resolve()
+    removed = []
+    for name in set(listed) - set(keep):
+        p = (out_dir / str(name)).resolve()
+        if root in p.parents and p.is_file():
+            p.unlink()
+            removed.append(p)
+    return removed

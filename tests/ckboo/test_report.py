@@ -1,0 +1,122 @@
+"""The reproduction report: paper values, the one-command run, recomputable numbers, clean reruns."""
+
+import json
+import math
+
+import pandas as pd
+import pytest
+
+from ckboo import paper, report
+from ckboo.cli import main
+from ckboo.paths import PATIENTS_DIR
+from tests.conftest import assert_table1_recomputable
+
+
+def test_paper_values_as_published():
+    assert paper.table1("patient1", "dqn")["objective"] == 3.53
+    assert paper.table1("patient2", "cpsat")["exec_time_s"] == 3600.0
+    assert paper.table1("patient3", "ils") is None
+    assert paper.time_reduction_pct("patient1", "dqn") == pytest.approx(100 * (1 - 35 / 54))
+    assert paper.objective_vs_exact_pct("patient2", "dqn") == pytest.approx(100 * (4.18 / 3.18 - 1))
+    assert math.isnan(paper.objective_vs_exact_pct("patient1", "clinical"))
+    assert paper.table2_value("patient3", "clinical", "Target", "Dmax") == 99.1
+    assert paper.table2_value("patient2", "dqn", "Esophagus", "Dmax") == 1.88
+    assert paper.table2_value("patient1", "heuristic", "Heart", "Dmean") == 0.5
+    assert math.isnan(paper.table2_value("patient1", "dqn", "Esophagus", "Dmax"))
+    assert math.isnan(paper.table2_value("patient1", "ils", "Target", "D95"))
+    # the paper's stated reductions are its Table 1 minutes, rounded
+    for p, pct in paper.STATED_TIME_REDUCTION_PCT.items():
+        assert abs(paper.time_reduction_pct(p, "dqn") - pct) < 2.5
+
+
+def _run(args, capsys):
+    code = main([*args, "--no-progress"])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsys):
+    out = tmp_path / "res"
+    args = ["--patients", "patient1", "--no-fmo", "--solvers", "dqn,heuristic,random,clinical",
+            "--time-limit", "2", "--out", str(out)]
+    code, stdout, _ = _run(args, capsys)
+    assert code == 0 and "patient1" in stdout
+    info = json.loads((out / "run.json").read_text())
+    for f in info["files"]:
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    assert {"table1.csv", "report.md", "run.json", "training.png", "trajectory_patient1.png"} <= set(
+        info["files"])
+    assert info["seed"] == 0 and info["time_limits_s"]["dqn"] == 2.0 and info["fmo"] is False
+    assert info["versions"]["torch"].startswith("2.13.0") and info["cpu"]["logical_cores"] >= 1
+    assert info["wall_s"]["total"] > 0 and info["exit_code"] == 0
+    df = pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""])
+    assert_table1_recomputable(df)
+    md = (out / "report.md").read_text()
+    for f in ("training.png", "trajectory_patient1.png"):
+        assert f"({f})" in md
+    dqn = df[df["method"] == "dqn"].iloc[0]
+    assert f"{dqn['objective']:.3f}" in md and "| 3.53 |" in md  # ours beside the paper's
+    red = report.time_reduction_pct(df, "patient1", "dqn")
+    assert f"{red:.0f} % reduction (paper: 35 %)" in md
+    assert "Not computed in this run (`--no-fmo`)" in md
+
+    # same seed: identical numbers (timings aside); a rerun without dqn removes its figures only
+    (out / "my_notes.txt").write_text("not ours")
+    code, _, _ = _run([*args[:4], "heuristic,random,clinical", *args[5:]], capsys)
+    assert code == 0
+    df2 = pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""])
+    cols = ["instance", "method", "objective", "arm_distance_mm", "treatment_time_min", "sequence"]
+    pd.testing.assert_frame_equal(df[df["method"] != "dqn"][cols].reset_index(drop=True),
+                                  df2[cols].reset_index(drop=True))
+    assert not (out / "training.png").exists() and not (out / "trajectory_patient1.png").exists()
+    assert (out / "my_notes.txt").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_exact_time_limit_and_paper_budget(tmp_path, capsys):
+    from ckboo.cli import build_parser, time_limits
+
+    a = build_parser().parse_args(["--paper"])
+    assert time_limits(a, ["cpsat", "dqn"]) == {"cpsat": 3600.0, "dqn": 10.0}
+    a = build_parser().parse_args(["--time-limit", "3", "--exact-time-limit", "7"])
+    assert time_limits(a, ["cpsat", "ils"]) == {"cpsat": 7.0, "ils": 3.0}
+    code, _, err = _run(["--patients", "patient1", "--exact-time-limit", "0"], capsys)
+    assert code == 2 and "--exact-time-limit must be > 0 (value: 0.0)" in err
+
+
+def test_failed_solver_is_in_the_report_and_exit_nonzero(tmp_path, capsys, monkeypatch):
+    from ckboo import registry
+    from ckboo.registry import Solver
+
+    class Boom(Solver):
+        name = "boom"
+
+        def solve(self, instance, *, time_limit, seed):
+            raise RuntimeError("solver exploded")
+
+    monkeypatch.setitem(registry._REGISTRY, "boom", Boom)
+    out = tmp_path / "res"
+    code, _, _ = _run(["--patients", "patient2", "--no-fmo", "--solvers", "heuristic,boom,clinical",
+                       "--out", str(out)], capsys)
+    assert code == 1
+    md = (out / "report.md").read_text()
+    assert "Failed: boom (RuntimeError: solver exploded)" in md
+    assert json.loads((out / "run.json").read_text())["exit_code"] == 1
+
+
+@pytest.mark.slow
+def test_main_command_with_plan_quality_one_patient(tmp_path, capsys):
+    """The full pipeline on one patient (builds its dose matrix when not cached: ~1 min)."""
+    out = tmp_path / "res"
+    code, stdout, _ = _run(["--patients", "patient3", "--solvers", "dqn,heuristic,clinical",
+                            "--time-limit", "2", "--out", str(out)], capsys)
+    assert code == 0 and "clinical check" in stdout
+    info = json.loads((out / "run.json").read_text())
+    assert {"table2.csv", "clinical_check.csv", "dvh_patient3.png", "dose_wash_patient3_dqn.png",
+            "trajectory_patient3.png"} <= set(info["files"])
+    md = (out / "report.md").read_text()
+    t2 = pd.read_csv(out / "table2.csv")
+    d98 = t2[(t2["method"] == "dqn") & (t2["structure"] == "Target") & (t2["metric"] == "D98")]
+    assert f"| {float(d98['value'].iloc[0]):.2f} | 43.00 |" in md  # ours beside Table A2's
+    assert "clinical constraint" in md
+    assert (PATIENTS_DIR / "patient3.json").is_file()
