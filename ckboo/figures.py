@@ -56,7 +56,7 @@ def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float],
                        label="demonstrator (ILS, stall 20)")
         if best_known is not None:
             ax.axhline(best_known, color=method_color("cpsat"), lw=1.5, ls="--",
-                       label="best known (ILS 10 s; = CP-SAT where compared)")
+                       label="best known (ILS 10 s, or CP-SAT where better)")
         ax.plot(minutes, vals, "o-", color=method_color("dqn"), ms=3, label="DQN (greedy decoding)")
         switch = next((m for m, r in zip(minutes, log, strict=True) if r.get("phase") == "self-play"), None)
         if switch is not None and switch > 0:

@@ -37,8 +37,8 @@ def _num(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
     return format(v, fmt)
 
 
-def _pct(v: float) -> str:
-    return "NA" if v is None or math.isnan(v) else f"{v:+.1f} %"
+def _pct(v: float, na: str = "NA") -> str:
+    return na if v is None or math.isnan(v) else f"{v:+.1f} %"
 
 
 def cpu_model() -> str:
@@ -140,9 +140,9 @@ def derived_md(df: pd.DataFrame, instance: str) -> list[str]:
         if m == "clinical":
             continue
         rows.append([m, _pct(-time_reduction_pct(df, instance, m)),
-                     _pct(-paper.time_reduction_pct(instance, m)),
+                     _pct(-paper.time_reduction_pct(instance, m), "–"),
                      _pct(objective_vs_exact_pct(df, instance, m)),
-                     _pct(paper.objective_vs_exact_pct(instance, m))])
+                     _pct(paper.objective_vs_exact_pct(instance, m), "–")])
     return _table(header, rows)
 
 
@@ -151,6 +151,9 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
     src = paper.TABLE2_SOURCE.get(instance, "")
     header = ["Structure", "Metric"]
     cols: list[tuple[str, bool]] = []
+    # the paper's plans first, in its order, then ours beyond the paper
+    methods = ([m for m in paper.PAPER_PLAN if m in methods]
+               + [m for m in methods if m not in paper.PAPER_PLAN])
     for m in methods:
         if m not in set(sub["method"]):
             continue

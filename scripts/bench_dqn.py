@@ -5,7 +5,7 @@
 Prints, per instance set, the mean objective of dqn, dqn-search, heuristic, heuristic-ls, random
 (best of 50) and ils (10 s, the best known here), the mean solve time, dqn-search's mean gap to
 ils, and the greedy inference time on 100-node instances; then generalization sets (50 and
-150 nodes, log-normal doses, K = 0.01).
+150 nodes, log-normal doses, K = 0.01). Writes results/bench/dqn.csv.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 import solvers  # noqa: F401
+from ckboo.atomic import write_text_atomic
 from ckboo.generator import (
     GeneratorConfig,
     LogNormalDoseSource,
@@ -25,11 +26,14 @@ from ckboo.generator import (
     random_instance,
 )
 from ckboo.instance import load_instance
-from ckboo.paths import PATIENTS_DIR
+from ckboo.paths import PATIENTS_DIR, RESULTS_DIR
 from ckboo.registry import make_solver
 from solvers.dqn import DEFAULT_CHECKPOINT
 
 METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "random", "ils")
+
+
+ROWS: list[dict] = []
 
 
 def run_set(name: str, insts, ckpt: str, methods=METHODS) -> dict[str, tuple[float, float]]:
@@ -45,12 +49,17 @@ def run_set(name: str, insts, ckpt: str, methods=METHODS) -> dict[str, tuple[flo
             vals.append(s.objective)
         objs[m] = np.array(vals)
         out[m] = (float(np.mean(vals)), float(np.mean(times)))
+        ROWS.append({"set": name, "method": m, "n_instances": len(insts), "mean_objective": out[m][0],
+                     "mean_time_s": out[m][1], "max_time_s": float(np.max(times))})
     line = "  ".join(f"{m} {v:.4f} ({t:.3f}s)" for m, (v, t) in out.items())
     print(f"{name:<22} {line}")
     if "ils" in objs and "dqn-search" in objs:
         gap = (objs["dqn-search"] - objs["ils"]) / objs["ils"]
         print(f"{'':<22} dqn-search vs ils: mean gap {100 * gap.mean():.2f} %, max {100 * gap.max():.2f} %,"
               f" within 1 % on {int((gap <= 0.01).sum())}/{gap.size}")
+        ROWS.append({"set": name, "method": "dqn-search gap to ils", "n_instances": gap.size,
+                     "mean_objective": float(gap.mean()), "mean_time_s": float("nan"),
+                     "max_time_s": float("nan"), "within_1pct": int((gap <= 0.01).sum())})
     return out
 
 
@@ -64,12 +73,16 @@ def main() -> None:
 
     net = _network(a.checkpoint)
     val = list(instance_set("validation", size=a.size))
+    greedy_decode(net, [val[0]])  # warm-up: the first forward pass pays torch's one-time set-up
     times = []
     for inst in val[:20]:
         t0 = time.perf_counter()
         greedy_decode(net, [inst])
         times.append(time.perf_counter() - t0)
     print(f"greedy inference, 100-node instances: mean {np.mean(times):.3f} s, max {np.max(times):.3f} s")
+    ROWS.append({"set": "validation[:20]", "method": "dqn greedy inference", "n_instances": len(times),
+                 "mean_objective": float("nan"), "mean_time_s": float(np.mean(times)),
+                 "max_time_s": float(np.max(times))})
     run_set("validation", val, a.checkpoint)
     run_set("test", list(instance_set("test", size=a.size)), a.checkpoint)
     for f in sorted(PATIENTS_DIR.glob("*.json")):
@@ -84,6 +97,11 @@ def main() -> None:
             a.checkpoint, few)
     run_set("gen: K = 0.01", [random_instance(3_300_000 + i, GeneratorConfig(spread_K=0.01))
                               for i in range(20)], a.checkpoint, few)
+    import pandas as pd
+
+    out = RESULTS_DIR / "bench" / "dqn.csv"
+    write_text_atomic(out, pd.DataFrame(ROWS).to_csv(index=False, float_format="%.6g"))
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

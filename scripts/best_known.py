@@ -5,9 +5,9 @@ dqn-search target ("within 1 % of the best known").
 
 Runs ``ils`` (stall-limited iterated local search) and keeps, per instance, the best of it and
 of any CP-SAT result for the same instance in ``results/bench/exact.csv`` (the long runs of
-``scripts/bench_exact.py``; ILS matched CP-SAT's best on every instance compared there). Writes
-``instances/<set>/best_known.csv`` (instance, objective, method, sequence) atomically; the
-sequence lets anyone recompute the objective with the shared evaluator.
+``scripts/bench_exact.py``). Writes ``instances/<set>/best_known.csv`` (instance, objective,
+method, sequence) atomically; the sequence, where the row comes from ILS, lets anyone recompute
+the objective with the shared evaluator.
 """
 
 from __future__ import annotations
@@ -38,12 +38,16 @@ def main() -> None:
                      "sequence": " ".join(map(str, s.sequence))})
     df = pd.DataFrame(rows)
     bench = RESULTS_DIR / "bench" / "exact.csv"
-    if bench.is_file():  # CP-SAT's best objective, where it is better (no sequence kept there)
+    if bench.is_file():  # CP-SAT's best objective where it beat ILS (that CSV keeps no sequence)
         ex = pd.read_csv(bench)
-        ex = ex[(ex["solver"] == "cpsat") & ex["objective"].notna()].groupby("instance")["objective"].min()
-        better = df["instance"].map(ex) < df["objective"] - 1e-9
-        if better.any():
-            print(f"CP-SAT better on {int(better.sum())} instances: {list(df.loc[better, 'instance'])}")
+        ex = ex[(ex["solver"] == "cpsat") & ex["objective"].notna()]
+        best = ex.loc[ex.groupby("instance")["objective"].idxmin()].set_index("instance")
+        for k, r in df.iterrows():
+            if r["instance"] in best.index and best.loc[r["instance"], "objective"] < r["objective"] - 1e-9:
+                b = best.loc[r["instance"]]
+                df.loc[k, ["objective", "method", "sequence"]] = [
+                    float(b["objective"]), f"cpsat {b['time_limit_s']:g} s (results/bench/exact.csv)", ""]
+                print(f"{r['instance']}: CP-SAT {b['objective']:.6f} < ILS {r['objective']:.6f}")
     out = folder / "best_known.csv"
     write_text_atomic(out, df.to_csv(index=False, float_format="%.17g"))
     print(f"mean best known objective {df['objective'].mean():.4f} over {len(df)} instances -> {out}")

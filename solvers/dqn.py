@@ -68,14 +68,17 @@ class DqnGreedy(Solver):
 class DqnSearch(Solver):
     """Best of ``k`` rollouts (the greedy one and k - 1 Boltzmann samples in one batch),
     then the ILS polish on the best: it stops after ``max_stall`` kicks without improvement
-    (so the result depends on the seed, not the machine), or at ``polish_s`` seconds."""
+    (so the result depends on the seed, not the machine), or when the whole solve reaches
+    ``budget_s`` seconds (the issue's 1 s per instance; 0.95 leaves room for packaging).
+    k = 8 and max_stall = 100 measured best on the validation set among (16, 50), (16, 100),
+    (32, 50), (8, 100): mean gap to the best known 0.10 %."""
 
     name = "dqn-search"
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 16, tau: float = 0.01,
-                 polish_s: float = 0.8, max_stall: int = 50) -> None:
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 8, tau: float = 0.01,
+                 budget_s: float = 0.95, max_stall: int = 100) -> None:
         self.checkpoint, self.k, self.tau = str(checkpoint), k, tau
-        self.polish_s, self.max_stall = polish_s, max_stall
+        self.budget_s, self.max_stall = budget_s, max_stall
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
@@ -89,7 +92,7 @@ class DqnSearch(Solver):
             return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
         best = min(seqs, key=lambda s: evaluate(instance, s).total)
         rollout_obj = evaluate(instance, best).total
-        budget = max(0.0, min(self.polish_s, time_limit - (time.perf_counter() - t0)))
+        budget = max(0.0, min(self.budget_s, time_limit) - (time.perf_counter() - t0))
         seq, stats = polish(instance, best, time_limit=budget, seed=seed, max_stall=self.max_stall)
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
@@ -99,12 +102,13 @@ class DqnSearch(Solver):
 
 @register
 class HeuristicLocalSearch(Solver):
-    """The greedy heuristic followed by the same polish as ``dqn-search``."""
+    """The greedy heuristic followed by the same polish as ``dqn-search`` (same stall count,
+    same total budget)."""
 
     name = "heuristic-ls"
 
-    def __init__(self, polish_s: float = 0.8, max_stall: int = 50) -> None:
-        self.polish_s, self.max_stall = polish_s, max_stall
+    def __init__(self, budget_s: float = 0.95, max_stall: int = 100) -> None:
+        self.budget_s, self.max_stall = budget_s, max_stall
 
     def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
         t0 = time.perf_counter()
@@ -112,7 +116,7 @@ class HeuristicLocalSearch(Solver):
         def build():
             start = NearestNHeuristic().solve(instance, time_limit=time_limit, seed=seed)
             first = sequence_or_raise(start)
-            budget = max(0.0, min(self.polish_s, time_limit - (time.perf_counter() - t0)))
+            budget = max(0.0, min(self.budget_s, time_limit) - (time.perf_counter() - t0))
             seq, stats = polish(instance, first, time_limit=budget, seed=seed,
                                 max_stall=self.max_stall)
             return seq, {"start_objective": start.objective, **stats}

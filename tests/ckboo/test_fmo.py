@@ -85,3 +85,12 @@ def test_bad_inputs_are_named(mini_patient):
         Protocol(penalties=(), backend="ipopt")
     with pytest.raises(ValueError, match="not beam nodes"):
         FluenceOptimizer(mini_patient).solve([0, 1])
+
+
+def test_same_beams_same_dose_and_dvh_columns(mini_patient):
+    """Reproducibility of the plan-quality stage: same beams (in any order) -> bit-identical
+    dose and DVH metrics, from a fresh optimizer each time."""
+    a_opt, b_opt = FluenceOptimizer(mini_patient), FluenceOptimizer(mini_patient)
+    a, b = a_opt.solve([1, 3, 5]), b_opt.solve([5, 1, 3])
+    assert np.array_equal(a.dose_gy, b.dose_gy) and a.total_mu == b.total_mu
+    assert a_opt.metrics(a.dose_gy) == b_opt.metrics(b.dose_gy)
