@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     files = [*written, *[f for fs in report_figures.values() for f in fs]]
     names = [str(Path(f).relative_to(args.out)) for f in files] + ["report.md", "run.json"]
     info = report.run_info(argv=argv, seed=args.seed, time_limits=limits, fmo=not args.no_fmo,
-                           wall_s=wall, files=names, exit_code=code)
+                           wall_s=wall, files=names, exit_code=code, out_dir=args.out)
     rel = {k: [str(Path(f).relative_to(args.out)) for f in v] for k, v in report_figures.items()}
     write_text_atomic(args.out / "report.md", report.write_report(
         df=df, t2=t2, checks=checks, info=info, figures=rel))

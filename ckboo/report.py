@@ -51,19 +51,25 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def git_state() -> dict[str, Any]:
+def git_state(out_dir: Path | None = None) -> dict[str, Any]:
+    """Commit and whether tracked files differ from it, the output folder aside (a run
+    rewrites the tracked results/ itself)."""
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
+    spec = ["--", "."]
+    if out_dir is not None and REPO_ROOT in Path(out_dir).resolve().parents:
+        spec.append(f":(exclude){Path(out_dir).resolve().relative_to(REPO_ROOT)}")
     try:
-        return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain",
-                                                                      "--untracked-files=no"))}
+        return {"commit": git("rev-parse", "HEAD"),
+                "dirty": bool(git("status", "--porcelain", "--untracked-files=no", *spec))}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
 
 
 def run_info(*, argv: Sequence[str], seed: int, time_limits: Mapping[str, float], fmo: bool,
-             wall_s: Mapping[str, float], files: Sequence[str], exit_code: int) -> dict[str, Any]:
+             wall_s: Mapping[str, float], files: Sequence[str], exit_code: int,
+             out_dir: Path | None = None) -> dict[str, Any]:
     versions = {"python": platform.python_version()}
     for pkg in PACKAGES:
         try:
@@ -71,7 +77,7 @@ def run_info(*, argv: Sequence[str], seed: int, time_limits: Mapping[str, float]
         except metadata.PackageNotFoundError:
             versions[pkg] = None
     return {"command": " ".join(["python compare.py", *argv]), "seed": seed,
-            "time_limits_s": dict(time_limits), "fmo": fmo, "git": git_state(), "versions": versions,
+            "time_limits_s": dict(time_limits), "fmo": fmo, "git": git_state(out_dir), "versions": versions,
             "cpu": {"model": cpu_model(), "logical_cores": os.cpu_count(),
                     "platform": platform.platform()},
             "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
