@@ -78,3 +78,18 @@ def assert_table1_recomputable(df) -> None:
         else:  # the paper's NA: objective and time are not defined for the clinical path
             assert math.isnan(r["objective"]) and math.isnan(r["exec_time_s"])
             assert len(seq) == inst.n_nodes - 1
+
+
+@pytest.fixture
+def boom_solver(monkeypatch) -> str:
+    """Registers a solver named 'boom' that raises, for the failure-reporting tests."""
+    from ckboo import registry
+
+    class Boom(registry.Solver):
+        name = "boom"
+
+        def solve(self, instance, *, time_limit, seed):
+            raise RuntimeError("solver exploded")
+
+    monkeypatch.setitem(registry._REGISTRY, "boom", Boom)
+    return "boom"

@@ -2,10 +2,9 @@
 import pandas as pd
 import pytest
 
-from ckboo import harness, registry
+from ckboo import harness
 from ckboo.cli import main
 from ckboo.generator import GeneratorConfig, write_set
-from ckboo.registry import Solver
 from tests.conftest import assert_table1_recomputable, tiny_dict, write_json
 
 
@@ -67,18 +66,11 @@ def test_unknown_names_are_clear_errors(inst_dir, tmp_path, capsys):
 
 
 def test_bad_instance_and_failing_solver_are_rows_and_exit_nonzero(
-        inst_dir, tmp_path, capsys, monkeypatch):
+        inst_dir, tmp_path, capsys, boom_solver):
     bad = tiny_dict()
     bad["n_beams"] = 99
     write_json(inst_dir / "zz-bad.json", bad)
 
-    class Boom(Solver):
-        name = "boom"
-
-        def solve(self, instance, *, time_limit, seed):
-            raise RuntimeError("solver exploded")
-
-    monkeypatch.setitem(registry._REGISTRY, "boom", Boom)
     out = tmp_path / "res"
     code, stdout, err = _run(["--instances", str(inst_dir), "--solvers", "heuristic,boom",
                               "--out", str(out)], capsys)

@@ -84,17 +84,7 @@ def test_exact_time_limit_and_paper_budget(tmp_path, capsys):
     assert code == 2 and "--exact-time-limit must be > 0 (value: 0.0)" in err
 
 
-def test_failed_solver_is_in_the_report_and_exit_nonzero(tmp_path, capsys, monkeypatch):
-    from ckboo import registry
-    from ckboo.registry import Solver
-
-    class Boom(Solver):
-        name = "boom"
-
-        def solve(self, instance, *, time_limit, seed):
-            raise RuntimeError("solver exploded")
-
-    monkeypatch.setitem(registry._REGISTRY, "boom", Boom)
+def test_failed_solver_is_in_the_report_and_exit_nonzero(tmp_path, capsys, boom_solver):
     out = tmp_path / "res"
     code, _, _ = _run(["--patients", "patient2", "--no-fmo", "--solvers", "heuristic,boom,clinical",
                        "--out", str(out)], capsys)
