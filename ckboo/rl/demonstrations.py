@@ -2,7 +2,7 @@
 
 The expert is the ``ils`` local search stopped by a stall count, not by a clock, so that the
 demonstrations (and a training run) are the same on every machine. ILS at ``max_stall=20``
-takes about 0.1 s on a 100-node instance and lands about 14% below the heuristic; the agent
+takes about 0.1 s on a 100-node instance and lands about 11 % below the heuristic; the agent
 learns from these trajectories through a large-margin loss beside its own TD loss, which
 gives it the look-ahead that epsilon/softmax exploration alone finds too slowly on 2 cores.
 """
