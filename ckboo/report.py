@@ -31,7 +31,8 @@ EXACT = "cpsat"
 PRIMARY = "dqn"
 
 
-def _num(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
+def fmt_number(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
+    """``format(v, fmt)``, or ``na`` for a missing value (None or NaN)."""
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return na
     return format(v, fmt)
@@ -131,11 +132,12 @@ def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
         status = r["status"] + (f": {r['error']}" if isinstance(r["error"], str) and r["error"] else "")
         rows.append([f"{r['method']}" + (f" ({paper.PAPER_METHOD[r['method']]})"
                                          if r["method"] in paper.PAPER_METHOD else ""),
-                     _num(r["objective"], ".3f"), _num(r["exec_time_s"], ".3f"),
-                     _num(r["arm_distance_mm"], ",.0f"), _num(r["treatment_time_min"], ".1f"), status,
-                     _num(p.get("objective"), ".2f", "–"), _num(p.get("exec_time_s"), ".2f", "–"),
-                     _num(p.get("arm_distance_mm"), ",.0f", "–"),
-                     _num(p.get("treatment_time_min"), ".0f", "–")])
+                     fmt_number(r["objective"], ".3f"), fmt_number(r["exec_time_s"], ".3f"),
+                     fmt_number(r["arm_distance_mm"], ",.0f"),
+                     fmt_number(r["treatment_time_min"], ".1f"), status,
+                     fmt_number(p.get("objective"), ".2f", "–"), fmt_number(p.get("exec_time_s"), ".2f", "–"),
+                     fmt_number(p.get("arm_distance_mm"), ",.0f", "–"),
+                     fmt_number(p.get("treatment_time_min"), ".0f", "–")])
     return _table(header, rows)
 
 
@@ -179,9 +181,9 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
             row = [s, f"{metric} ({unit})"]
             for m, is_paper in cols:
                 if is_paper:
-                    row.append(_num(paper.table2_value(instance, m, s, metric), ".2f", "–"))
+                    row.append(fmt_number(paper.table2_value(instance, m, s, metric), ".2f", "–"))
                 else:
-                    row.append(_num(float(cells.get(m, math.nan)), ".2f"))
+                    row.append(fmt_number(float(cells.get(m, math.nan)), ".2f"))
             rows.append(row)
     return [f"Paper values from its {src} (real CT patient; ours: phantom)."] + [""] + _table(header, rows)
 
@@ -212,7 +214,7 @@ def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> s
         gap = _value(df, instance, EXACT, "gap")
         parts.append(f"{PRIMARY}'s objective is {objective_vs_exact_pct(df, instance, PRIMARY):.1f} % above "
                      f"the exact solver's {ex:.3f} ({EXACT}, proven gap "
-                     f"{_num(100 * gap, '.1f')} %; paper: DQN "
+                     f"{fmt_number(100 * gap, '.1f')} %; paper: DQN "
                      f"{paper.objective_vs_exact_pct(instance, 'dqn'):.0f} % above Gurobi).")
     if checks is not None and len(checks[checks["instance"] == instance]):
         c = checks[checks["instance"] == instance]
@@ -259,9 +261,11 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
     for inst in instances:
         L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
         ex_gap = _value(df, inst, EXACT, "gap")
+        bound = _value(df, inst, EXACT, "bound")
         L += ["Derived: treatment time and objective relative to the clinical path and the exact "
-              f"solver (negative = shorter/lower). Exact solver's proven gap: {_num(100 * ex_gap, '.1f')} %"
-              f" (bound {_num(_value(df, inst, EXACT, 'bound'), '.3f')}).", ""] + derived_md(df, inst) + [""]
+              "solver (negative = shorter/lower). Exact solver's proven gap: "
+              f"{fmt_number(100 * ex_gap, '.1f')} % (bound {fmt_number(bound, '.3f')}).", ""]
+        L += derived_md(df, inst) + [""]
     L += ["## Table 2: dose-volume parameters", ""]
     if t2 is None or not len(t2):
         L += ["Not computed in this run (`--no-fmo`).", ""]

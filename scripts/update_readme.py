@@ -10,20 +10,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import pandas as pd
 
 from ckboo.atomic import write_text_atomic
 from ckboo.paths import REPO_ROOT
-from ckboo.report import limits_text
+from ckboo.report import fmt_number, limits_text
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
-
-
-def _num(v: float, fmt: str) -> str:
-    return "NA" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
 def table_markdown(df: pd.DataFrame) -> str:
@@ -40,10 +35,11 @@ def table_markdown(df: pd.DataFrame) -> str:
             r = sub[sub["method"] == m][["objective", "exec_time_s", "arm_distance_mm",
                                          "treatment_time_min"]].mean()
             red = 100.0 * (r["treatment_time_min"] / clin - 1.0)
-            lines.append(f"| {m} | {_num(r['objective'], '.3f')} | {_num(r['exec_time_s'], '.3f')} "
-                         f"| {_num(r['arm_distance_mm'], ',.0f')} | "
-                         f"{_num(r['treatment_time_min'], '.1f')} | "
-                         f"{'' if m == 'clinical' else _num(red, '+.0f') + ' %'} |")
+            lines.append(f"| {m} | {fmt_number(r['objective'], '.3f')} | "
+                         f"{fmt_number(r['exec_time_s'], '.3f')} "
+                         f"| {fmt_number(r['arm_distance_mm'], ',.0f')} | "
+                         f"{fmt_number(r['treatment_time_min'], '.1f')} | "
+                         f"{'' if m == 'clinical' else fmt_number(red, '+.0f') + ' %'} |")
         lines.append("")
     return "\n".join(lines)
 

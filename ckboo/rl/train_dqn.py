@@ -31,7 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -156,10 +156,10 @@ def transitions(slots: np.ndarray, seq: np.ndarray, rewards: np.ndarray, n_step:
 
 
 def cat_tensors(a: InstanceTensors, b: InstanceTensors) -> InstanceTensors:
-    return InstanceTensors(*(torch.cat([x, y]) for x, y in (
-        (a.dist, b.dist), (a.score, b.score), (a.spread, b.spread), (a.cos, b.cos),
-        (a.node_feats, b.node_feats), (a.home, b.home))), a.n_beams, torch.cat([a.return_home,
-                                                                               b.return_home]))
+    """Two batches of instance tensors as one (same node count and n_beams)."""
+    return InstanceTensors(**{f.name: a.n_beams if f.name == "n_beams" else
+                              torch.cat([getattr(a, f.name), getattr(b, f.name)])
+                              for f in fields(InstanceTensors)})
 
 
 def cat_batches(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
