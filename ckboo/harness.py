@@ -1,8 +1,10 @@
-"""Runs solvers over instances and builds the paper's Table 1 as one row per (instance, method).
+"""The one runner: jobs (instances x solvers x stops x seeds) through an executor and the job
+store, then the paper's Table 1 built once from the outcomes, one row per job.
 
-Every number in a row comes from the shared evaluator applied to the row's ``sequence`` on the
-row's ``instance_file``, so the CSV can be re-checked without rerunning anything. A solver that
-raises is reported as a ``failed`` row with its error; the other jobs still run.
+compare.py, every benchmark script, best_known and the DQN trainer's baselines run through
+:func:`run`. Every number in a row comes from the shared evaluator applied to the row's
+``sequence`` on the row's ``instance_file``, so the CSV can be re-checked without rerunning
+anything. A solver that raises is a ``failed`` row with its error; the other jobs still run.
 """
 
 from __future__ import annotations
@@ -10,9 +12,8 @@ from __future__ import annotations
 import json
 import math
 import sys
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,16 +22,27 @@ from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers every solver)
 from ckboo.atomic import write_text_atomic
+from ckboo.executors import SerialExecutor
 from ckboo.instance import Instance, InstanceError, load_instance
+from ckboo.jobs import Job, JobOutcome
+from ckboo.jobstore import JobStore
 from ckboo.paths import PATIENTS_DIR
-from ckboo.registry import make_solver, solver_names
+from ckboo.registry import (
+    headline_solver,
+    make_solver,
+    solver_class,
+    solver_names,
+    solvers_with_role,
+)
+from ckboo.solution import Solution
+from ckboo.stop import Stop
 from ckboo.treatment_time import DEFAULT_TIME_MODEL, TreatmentTimeModel
 
 TABLE1_COLUMNS = [
     "instance", "method", "objective", "distance_term", "dose_term", "spread_term",
     "exec_time_s", "arm_distance_mm", "treatment_time_min", "n_beams", "n_nodes_visited",
     "sequence", "status", "seed", "bound", "gap", "mu_per_fraction", "time_limit_s",
-    "instance_file", "error", "extras",
+    "instance_file", "error", "extras", "solver", "params", "stop", "budget_kind",
 ]
 
 
@@ -105,28 +117,156 @@ def _fmt_seq(seq: Sequence[int] | None) -> str:
     return "" if seq is None else " ".join(str(v) for v in seq)
 
 
-def _row(item: LoadedInstance, method: str, seed: int, time_limit: float) -> dict[str, Any]:
-    row: dict[str, Any] = dict.fromkeys(TABLE1_COLUMNS, math.nan)
-    row.update(instance=item.name, method=method, seed=seed, time_limit_s=time_limit,
-               instance_file=str(item.path), sequence="", error="", extras="{}")
-    return row
+# ----- building the jobs ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class SolverSpec:
+    """One solver entry of a sweep: the registry name, parameters, the stops to run it with
+    (its default work budget when none are given) and the label its rows carry."""
+
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+    stops: tuple[Stop, ...] = ()
+    label: str = ""
 
 
-def run_job(item: LoadedInstance, method: str, *, time_limit: float, seed: int,
-            time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL) -> dict[str, Any]:
-    row = _row(item, method, seed, time_limit)
-    if item.instance is None:
-        row.update(status="failed", error=item.error)
-        return row
-    inst = item.instance
-    row["n_beams"] = inst.n_beams
+def make_jobs(items: Sequence[LoadedInstance], specs: Sequence[SolverSpec], seeds: Sequence[int],
+              *, wall_cap_s: float | None = None) -> list[Job]:
+    """instances x solvers x stops x seeds, in that order. ``wall_cap_s`` caps every work
+    budget's wall time (a safety net that should never fire)."""
+    jobs = []
+    fingerprints: dict[int, dict] = {}
+    for it in items:
+        if it.instance is None:
+            continue
+        for k, spec in enumerate(specs):
+            if k not in fingerprints:
+                fingerprints[k] = dict(make_solver(spec.name, **dict(spec.params)).fingerprint())
+            stops = spec.stops or (solver_class(spec.name).default_stop,)
+            for stop in stops:
+                run_stop = stop.with_wall_cap(wall_cap_s) if stop.kind == "work" else stop
+                label = spec.label or spec.name
+                if len(stops) > 1 and not spec.label:
+                    label = f"{spec.name} [{stop.label()}]"
+                for seed in seeds:
+                    jobs.append(Job(instance=it.instance, instance_file=str(it.path), solver=spec.name,
+                                    stop=run_stop, seed=int(seed), params=dict(spec.params),
+                                    label=label, fingerprint=fingerprints[k]))
+    return jobs
+
+
+# ----- the one runner -----------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """What a run produced, in job order: each job's outcome (None: not run, interrupted)."""
+
+    jobs: list[Job]
+    outcomes: dict[str, JobOutcome] = field(default_factory=dict)
+    reused: int = 0
+    computed: int = 0
+    interrupted: bool = False
+
+    def pairs(self) -> list[tuple[Job, JobOutcome]]:
+        return [(j, self.outcomes[j.key]) for j in self.jobs if j.key in self.outcomes]
+
+    @property
+    def finished(self) -> int:
+        return len(self.outcomes)
+
+    def solutions(self, method: str) -> list[Solution | None]:
+        """``method``'s solutions in job order (None for a failed job)."""
+        return [o.solution for j, o in self.pairs() if j.method == method]
+
+
+def solve_all(instances: Sequence[Instance], specs: Sequence[SolverSpec], seeds: Sequence[int] = (0,),
+              executor: Any = None, *, progress: bool = False, desc: str = "solving") -> RunResult:
+    """The runner for code that holds instances in memory (benchmarks, the trainer's baselines)."""
+    items = [LoadedInstance(Path(i.source), i) for i in instances]
+    return run(make_jobs(items, specs, seeds), executor, progress=progress, desc=desc)
+
+
+def run(jobs: Sequence[Job], executor: Any = None, *, store: JobStore | None = None,
+        progress: bool = True, desc: str = "solving") -> RunResult:
+    """Run every job not already in ``store`` on ``executor`` (default: in this process),
+    storing each as it finishes. Ctrl-C raises :class:`Interrupted` carrying what finished."""
+    executor = executor or SerialExecutor()
+    res = RunResult(list(jobs))
+    todo = []
+    seen: set[str] = set()
+    for job in jobs:
+        if job.key in seen:
+            continue
+        seen.add(job.key)
+        cached = store.load(job) if store is not None else None
+        if cached is not None:
+            res.outcomes[job.key] = cached
+            res.reused += 1
+        else:
+            todo.append(job)
+    bar = tqdm(total=len(seen), initial=res.reused, desc=desc, unit="job", disable=not progress,
+               file=sys.stderr)
+
+    def done(job: Job, outcome: JobOutcome) -> None:
+        if store is not None:
+            store.save(job, outcome)
+        res.outcomes[job.key] = outcome
+        res.computed += 1
+        bar.set_postfix_str(f"{job.instance.name} / {job.method}", refresh=False)
+        bar.update(1)
+
     try:
-        solver = make_solver(method)
-        t0 = time.perf_counter()
-        sol = solver.solve(inst, time_limit=time_limit, seed=seed)
-        elapsed = time.perf_counter() - t0
-    except Exception as exc:  # a broken solver is a row, not a crash of the whole run
-        row.update(status="failed", error=f"{type(exc).__name__}: {exc}")
+        if todo:
+            executor.run(todo, done)
+    except KeyboardInterrupt:
+        res.interrupted = True
+        raise Interrupted(res) from None
+    finally:
+        bar.close()
+    return res
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a run; ``result`` holds the jobs that finished (all stored)."""
+
+    def __init__(self, result: RunResult):
+        super().__init__("interrupted")
+        self.result = result
+
+
+# ----- Table 1, built once from the outcomes ----------------------------------------------
+def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
+           monitor_units: Mapping[tuple[str, str], float] | None = None,
+           time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL) -> pd.DataFrame:
+    """One row per job (and one failed row per instance that did not load), every number from
+    the one evaluator; ``monitor_units[(instance, method)]`` from plan quality, where known."""
+    rows = []
+    methods = {j.method: j.solver for j in result.jobs} or {"": ""}
+    for it in items:  # an instance that did not load: a failed row per method
+        if it.instance is None:
+            for method, solver in methods.items():
+                row = dict.fromkeys(TABLE1_COLUMNS, math.nan)
+                row.update(instance=it.name, method=method, solver=solver,
+                           instance_file=str(it.path), sequence="", status="failed",
+                           error=it.error, extras="{}", params="{}", stop="", budget_kind="")
+                rows.append(row)
+    mu = monitor_units or {}
+    for job, out in result.pairs():
+        rows.append(_row(job, out, mu.get((job.instance.name, job.method)), time_model))
+    return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
+
+
+def _row(job: Job, out: JobOutcome, mu: float | None, time_model: TreatmentTimeModel
+         ) -> dict[str, Any]:
+    inst = job.instance
+    row: dict[str, Any] = dict.fromkeys(TABLE1_COLUMNS, math.nan)
+    row.update(instance=inst.name, method=job.method, solver=job.solver, seed=job.seed,
+               time_limit_s=job.stop.time_limit_s if job.stop.time_limit_s is not None else math.nan,
+               stop=job.stop.label(), budget_kind=job.stop.kind,
+               params=json.dumps({k: str(v) for k, v in job.params.items()}, sort_keys=True),
+               instance_file=job.instance_file, sequence="", error=out.error, extras="{}",
+               n_beams=inst.n_beams)
+    sol = out.solution
+    if sol is None:
+        row["status"] = "failed"
         return row
     row.update(status=sol.status, sequence=_fmt_seq(sol.sequence),
                extras=json.dumps(dict(sol.extras), sort_keys=True, default=str))
@@ -136,28 +276,18 @@ def run_job(item: LoadedInstance, method: str, *, time_limit: float, seed: int,
     if sol.breakdown is not None:
         b = sol.breakdown
         row.update(arm_distance_mm=b.arm_distance_mm, n_nodes_visited=b.n_nodes,
-                   treatment_time_min=time_model.minutes(b.arm_distance_mm, b.n_nodes))
-        if solver.optimizes:
+                   treatment_time_min=time_model.minutes(b.arm_distance_mm, b.n_nodes,
+                                                         monitor_units=mu))
+        if mu is not None:
+            row["mu_per_fraction"] = mu
+        if out.optimizes:
             row.update(objective=b.total, distance_term=b.distance, dose_term=b.dose,
                        spread_term=b.spread)
-    if solver.optimizes:
-        row["exec_time_s"] = elapsed
+    if out.optimizes:
+        row["exec_time_s"] = out.exec_time_s
     if "reason" in sol.extras and sol.sequence is None:
         row["error"] = str(sol.extras["reason"])
     return row
-
-
-def run(items: Sequence[LoadedInstance], methods: Sequence[str], *,
-        time_limit: float | Mapping[str, float], seed: int, progress: bool = True) -> pd.DataFrame:
-    """Every method on every instance; ``time_limit`` is one limit or one per method."""
-    limits = time_limit if isinstance(time_limit, Mapping) else dict.fromkeys(methods, time_limit)
-    jobs = [(it, m) for it in items for m in methods]
-    rows = []
-    bar = tqdm(jobs, desc="solving", unit="job", disable=not progress, file=sys.stderr)
-    for it, m in bar:
-        bar.set_postfix_str(f"{it.name} / {m}", refresh=False)
-        rows.append(run_job(it, m, time_limit=float(limits[m]), seed=seed))
-    return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
 
 
 def write_csv(df: pd.DataFrame, path: Path) -> Path:
@@ -169,42 +299,61 @@ def write_table1(df: pd.DataFrame, out_dir: Path) -> Path:
     return write_csv(df, Path(out_dir) / "table1.csv")
 
 
-def add_plan_quality(df: pd.DataFrame, items: Sequence[LoadedInstance], out_dir: Path, *,
-                     progress: bool = True, time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL
-                     ) -> tuple[pd.DataFrame, pd.DataFrame, list[str], list[Path]]:
-    """FMO for every method's beams on the patient instances; fills MU and treatment time.
-
-    Returns table 2, the clinical check, the errors (one per failed patient) and the figures."""
+def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Path, *,
+                 progress: bool = True) -> PlanQuality:
+    """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
+    MU of each plan (for the treatment time), one error per failed patient, the figures."""
     from ckboo import plan_quality as pq
 
     t2, checks, errors, figures = [], [], [], []
+    mu: dict[tuple[str, str], float] = {}
+    by_instance: dict[str, dict[str, list[int]]] = {}
+    for job, out in result.pairs():
+        if out.solution is not None and out.solution.sequence is not None:
+            by_instance.setdefault(job.instance.name, {})[job.method] = list(out.solution.sequence)
     for it in items:
         if it.instance is None or not pq.is_patient(it.name, dict(it.instance.extra)):
             continue
-        rows = df[(df["instance"] == it.name) & (df["sequence"] != "")]
-        seqs = {r["method"]: [int(v) for v in r["sequence"].split()] for _, r in rows.iterrows()}
+        seqs = by_instance.get(it.name)
         if not seqs:
             continue
         try:
             pp = pq.plan_patient(it.name, seqs, progress=progress)
         except Exception as exc:  # one patient's failure must not lose the others
             errors.append(f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}")
-            df.loc[df["instance"] == it.name, "error"] = errors[-1]
             continue
-        for idx, r in rows.iterrows():
-            plan = pp.plans[r["method"]]
-            df.loc[idx, "mu_per_fraction"] = plan.total_mu
-            df.loc[idx, "treatment_time_min"] = time_model.minutes(
-                r["arm_distance_mm"], int(r["n_nodes_visited"]), monitor_units=plan.total_mu)
+        for method, plan in pp.plans.items():
+            mu[it.name, method] = plan.total_mu
         t2 += pq.table2_rows(pp)
         checks += pq.check_rows(pp)
         figures.append(pq.plot_dvh(pp, Path(out_dir)))
-        best = next((m for m in ("dqn", "cpsat", "ils", "heuristic", "random") if m in pp.plans),
-                    None)
+        best = _dose_wash_method(list(pp.plans))
         if best is not None and "clinical" in pp.plans:
             figures.append(pq.plot_dose_wash(pp, best, Path(out_dir)))
-    return (pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
-            pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), errors, figures)
+    return PlanQuality(pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
+                       pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), mu, errors, figures)
+
+
+def _dose_wash_method(methods: Sequence[str]) -> str | None:
+    """The method whose dose wash the report shows: the headline solver, else the first
+    optimizer by role (exact, heuristic, baseline)."""
+    head = headline_solver()
+    if head in methods:
+        return head
+    for role in ("exact", "learned", "heuristic", "baseline"):
+        for m in solvers_with_role(role):
+            if m in methods:
+                return m
+    return None
+
+
+@dataclass(frozen=True)
+class PlanQuality:
+    table2: pd.DataFrame
+    checks: pd.DataFrame
+    monitor_units: dict[tuple[str, str], float]
+    errors: list[str]
+    figures: list[Path]
 
 
 def _cell(v: Any, fmt: str) -> str:

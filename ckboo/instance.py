@@ -9,6 +9,7 @@ pairwise spread penalties, the allowed-edge mask) are derived once and cached.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -97,6 +98,13 @@ class Instance:
             out["clinical_order"] = list(self.clinical_order)
         out.update(self.extra)
         return out
+
+    @cached_property
+    def content_hash(self) -> str:
+        """sha256 of the instance's content (not its file name or location): the job store's
+        key, so a renamed or moved file is the same job and an edited one a new job."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode("utf-8")).hexdigest()
 
     def with_changes(self, **changes: Any) -> Instance:
         """A new validated instance with some spec fields replaced (e.g. ``n_beams=8``)."""

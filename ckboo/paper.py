@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import math
 
-# our method name -> the paper's (Table 1 / Tables 2, A1, A2 "X-Plan")
-PAPER_METHOD = {"dqn": "DQN", "cpsat": "Gurobi", "heuristic": "Heuristic", "random": "Random",
-                "clinical": "Clinical"}
-PAPER_PLAN = {"dqn": "DQN-Plan", "cpsat": "Gurobi-Plan", "heuristic": "Heuristic-Plan",
-              "random": "Random-Plan", "clinical": "Full-Plan"}
+# The paper's method names (Table 1), in its order; our solvers name theirs in ``paper_name``.
+METHODS = ("DQN", "Gurobi", "Heuristic", "Random", "Clinical")
+EXACT = "Gurobi"
+
+
+def plan_name(method: str) -> str:
+    """The paper's name for a method's plan in Tables 2, A1, A2: 'DQN-Plan', or 'Full-Plan'."""
+    return "Full-Plan" if method == "Clinical" else f"{method}-Plan"
 TABLE2_SOURCE = {"patient1": "Table 2", "patient2": "Table A1", "patient3": "Table A2"}
 
 NA = math.nan
@@ -92,19 +95,18 @@ _TABLE2: dict[str, dict[str, tuple[tuple[float, ...], dict[str, tuple[float, ...
 }
 
 
-def table1(patient: str, method: str) -> dict[str, float] | None:
-    """The paper's Table 1 row for our ``method`` on ``patient`` (None if the paper has none)."""
-    name = PAPER_METHOD.get(method)
+def table1(patient: str, method: str | None) -> dict[str, float] | None:
+    """The paper's Table 1 row for its ``method`` (e.g. 'DQN') on ``patient`` (None if none)."""
     for p, m, obj, ex, nodes, mm, minutes in TABLE1:
-        if p == patient and m == name:
+        if p == patient and m == method:
             return {"objective": obj, "exec_time_s": ex, "n_nodes": nodes, "arm_distance_mm": mm,
                     "treatment_time_min": minutes}
     return None
 
 
-def table2_value(patient: str, method: str, structure: str, metric: str) -> float:
-    """The paper's dose-volume value (NaN where it reports none)."""
-    plan = _TABLE2.get(patient, {}).get(PAPER_PLAN.get(method, ""))
+def table2_value(patient: str, method: str | None, structure: str, metric: str) -> float:
+    """The paper's dose-volume value of its ``method``'s plan (NaN where it reports none)."""
+    plan = _TABLE2.get(patient, {}).get(plan_name(method)) if method else None
     if plan is None:
         return NA
     target, oars = plan
@@ -118,17 +120,17 @@ def paper_structures(patient: str) -> list[str]:
     return ["Target", *_TABLE2.get(patient, {}).get("Full-Plan", ((), {}))[1]]
 
 
-def time_reduction_pct(patient: str, method: str) -> float:
+def time_reduction_pct(patient: str, method: str | None) -> float:
     """The paper's reduction of treatment time of ``method`` vs its clinical plan, from Table 1."""
-    row, clin = table1(patient, method), table1(patient, "clinical")
+    row, clin = table1(patient, method), table1(patient, "Clinical")
     if row is None or clin is None:
         return NA
     return 100.0 * (1.0 - row["treatment_time_min"] / clin["treatment_time_min"])
 
 
-def objective_vs_exact_pct(patient: str, method: str) -> float:
+def objective_vs_exact_pct(patient: str, method: str | None) -> float:
     """The paper's objective of ``method`` relative to Gurobi's, from Table 1 (%)."""
-    row, ex = table1(patient, method), table1(patient, "cpsat")
+    row, ex = table1(patient, method), table1(patient, EXACT)
     if row is None or ex is None or math.isnan(row["objective"]):
         return NA
     return 100.0 * (row["objective"] / ex["objective"] - 1.0)

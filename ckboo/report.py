@@ -27,8 +27,39 @@ from ckboo.paths import REPO_ROOT
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
             "matplotlib", "tqdm")
 OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
-EXACT = "cpsat"
-PRIMARY = "dqn"
+RUN_MARKER = "ckboo-run/1"  # run.json files this suite wrote carry it; cleanup trusts no other
+
+
+def _exact() -> str:
+    import solvers  # noqa: F401
+    from ckboo.registry import solvers_with_role
+
+    return next(iter(solvers_with_role("exact")), "")
+
+
+def _reference() -> str:
+    import solvers  # noqa: F401
+    from ckboo.registry import solvers_with_role
+
+    return next(iter(solvers_with_role("reference")), "")
+
+
+def _primary() -> str:
+    import solvers  # noqa: F401
+    from ckboo.registry import headline_solver
+
+    return headline_solver() or ""
+
+
+def paper_name(method: str) -> str | None:
+    """The paper's name for one of our methods (via the solver's metadata), or None."""
+    import solvers  # noqa: F401
+    from ckboo.registry import UnknownSolverError, solver_class
+
+    try:
+        return solver_class(method).paper_name
+    except UnknownSolverError:
+        return None
 
 
 def fmt_number(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
@@ -68,17 +99,19 @@ def git_state(out_dir: Path | None = None) -> dict[str, Any]:
         return {"commit": None, "dirty": None}
 
 
-def run_info(*, argv: Sequence[str], seed: int, time_limits: Mapping[str, float], fmo: bool,
-             wall_s: Mapping[str, float], files: Sequence[str], exit_code: int,
-             out_dir: Path | None = None) -> dict[str, Any]:
+def run_info(*, argv: Sequence[str], seeds: Sequence[int], budgets: Mapping[str, Mapping[str, Any]],
+             fmo: bool, wall_s: Mapping[str, float], files: Sequence[str], exit_code: int,
+             out_dir: Path | None = None, execution: Mapping[str, Any] | None = None
+             ) -> dict[str, Any]:
     versions = {"python": platform.python_version()}
     for pkg in PACKAGES:
         try:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             versions[pkg] = None
-    return {"command": " ".join(["python compare.py", *argv]), "seed": seed,
-            "time_limits_s": dict(time_limits), "fmo": fmo, "git": git_state(out_dir), "versions": versions,
+    return {"format": RUN_MARKER, "command": " ".join(["python compare.py", *argv]),
+            "seeds": list(seeds), "budgets": {k: dict(v) for k, v in budgets.items()},
+            "execution": dict(execution or {}), "fmo": fmo, "git": git_state(out_dir), "versions": versions,
             "cpu": {"model": cpu_model(), "logical_cores": os.cpu_count(),
                     "platform": platform.platform()},
             "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
@@ -96,24 +129,30 @@ def _value(df: pd.DataFrame, instance: str, method: str, col: str) -> float:
 
 
 def time_reduction_pct(df: pd.DataFrame, instance: str, method: str) -> float:
-    clin = _value(df, instance, "clinical", "treatment_time_min")
+    clin = _value(df, instance, _reference(), "treatment_time_min")
     return 100.0 * (1.0 - _value(df, instance, method, "treatment_time_min") / clin)
 
 
 def objective_vs_exact_pct(df: pd.DataFrame, instance: str, method: str) -> float:
-    return 100.0 * (_value(df, instance, method, "objective") / _value(df, instance, EXACT, "objective")
+    return 100.0 * (_value(df, instance, method, "objective") / _value(df, instance, _exact(), "objective")
                     - 1.0)
 
 
 # ---------------------------------------------------------------- markdown pieces
-def limits_text(limits: Mapping[str, float]) -> str:
-    """'10 s per solver' or '10 s per solver, cpsat 3600 s': the common limit and the exceptions."""
-    if not limits:
+def budgets_text(budgets: Mapping[str, Mapping[str, Any]]) -> str:
+    """'work budgets: ils stall 300, iterations 5000; cpsat dtime 5' or '10 s per solver'."""
+    from ckboo.stop import Stop
+
+    if not budgets:
         return "none"
-    vals = list(limits.values())
-    common = max(set(vals), key=vals.count)
-    rest = [f"{k} {v:g} s" for k, v in limits.items() if v != common]
-    return ", ".join([f"{common:g} s per solver", *rest])
+    stops = {m: Stop(**{k: v for k, v in b.items() if k in Stop.__dataclass_fields__})
+             for m, b in budgets.items()}
+    kinds = {s.kind for s in stops.values()}
+    labels = {m: s.label() for m, s in stops.items() if s.kind != "none"}
+    if kinds == {"time"} and len(set(labels.values())) == 1:
+        return f"{next(iter(labels.values()))} per solver (wall clock)"
+    head = "work budgets" if "time" not in kinds else "budgets"
+    return f"{head}: " + "; ".join(f"{m} {v}" for m, v in labels.items()) if labels else "none"
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "r") -> list[str]:
@@ -128,10 +167,10 @@ def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
               "paper Obj.", "paper exec. (s)", "paper arm (mm)", "paper time (min)"]
     rows = []
     for _, r in _rows(df, instance).iterrows():
-        p = paper.table1(instance, r["method"]) or {}
+        pname = paper_name(r["solver"]) if isinstance(r.get("solver"), str) else None
+        p = paper.table1(instance, pname) or {}
         status = r["status"] + (f": {r['error']}" if isinstance(r["error"], str) and r["error"] else "")
-        rows.append([f"{r['method']}" + (f" ({paper.PAPER_METHOD[r['method']]})"
-                                         if r["method"] in paper.PAPER_METHOD else ""),
+        rows.append([f"{r['method']}" + (f" ({pname})" if pname else ""),
                      fmt_number(r["objective"], ".3f"), fmt_number(r["exec_time_s"], ".3f"),
                      fmt_number(r["arm_distance_mm"], ",.0f"),
                      fmt_number(r["treatment_time_min"], ".1f"), status,
@@ -142,15 +181,17 @@ def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
 
 
 def derived_md(df: pd.DataFrame, instance: str) -> list[str]:
-    header = ["Method", "time vs clinical", "paper", f"objective vs exact ({EXACT})", "paper (vs Gurobi)"]
+    header = ["Method", "time vs clinical", "paper", f"objective vs exact ({_exact()})", "paper (vs Gurobi)"]
     rows = []
-    for m in _rows(df, instance)["method"]:
-        if m == "clinical":
+    for _, r in _rows(df, instance).iterrows():
+        m = r["method"]
+        if r["solver"] == _reference():
             continue
+        pname = paper_name(r["solver"])
         rows.append([m, _pct(-time_reduction_pct(df, instance, m)),
-                     _pct(-paper.time_reduction_pct(instance, m), "–"),
+                     _pct(-paper.time_reduction_pct(instance, pname), "–"),
                      _pct(objective_vs_exact_pct(df, instance, m)),
-                     _pct(paper.objective_vs_exact_pct(instance, m), "–")])
+                     _pct(paper.objective_vs_exact_pct(instance, pname), "–")])
     return _table(header, rows)
 
 
@@ -160,16 +201,17 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
     header = ["Structure", "Metric"]
     cols: list[tuple[str, bool]] = []
     # the paper's plans first, in its order, then ours beyond the paper
-    methods = ([m for m in paper.PAPER_PLAN if m in methods]
-               + [m for m in methods if m not in paper.PAPER_PLAN])
+    names = {m: paper_name(m) for m in methods}
+    methods = ([m for p in paper.METHODS for m in methods if names[m] == p]
+               + [m for m in methods if names[m] is None])
     for m in methods:
         if m not in set(sub["method"]):
             continue
         cols.append((m, False))
-        header.append(m if m != "clinical" else "clinical (full plan)")
-        if m in paper.PAPER_PLAN:
+        header.append(m if m != _reference() else f"{m} (full plan)")
+        if names[m] is not None:
             cols.append((m, True))
-            header.append(f"paper {paper.PAPER_PLAN[m]}")
+            header.append(f"paper {paper.plan_name(names[m])}")
     rows = []
     structures = ["Target", *[s for s in OAR_ORDER if s in set(sub["structure"])]]
     for s in structures:
@@ -181,7 +223,7 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
             row = [s, f"{metric} ({unit})"]
             for m, is_paper in cols:
                 if is_paper:
-                    row.append(fmt_number(paper.table2_value(instance, m, s, metric), ".2f", "–"))
+                    row.append(fmt_number(paper.table2_value(instance, names[m], s, metric), ".2f", "–"))
                 else:
                     row.append(fmt_number(float(cells.get(m, math.nan)), ".2f"))
             rows.append(row)
@@ -191,8 +233,9 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
 def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> str:
     """A generated summary of one patient: reductions, objective vs exact, the clinical check."""
     parts = []
-    clin = _value(df, instance, "clinical", "treatment_time_min")
-    n_nodes = _value(df, instance, "clinical", "n_nodes_visited")
+    PRIMARY, EXACT = _primary(), _exact()
+    clin = _value(df, instance, _reference(), "treatment_time_min")
+    n_nodes = _value(df, instance, _reference(), "n_nodes_visited")
     t = _value(df, instance, PRIMARY, "treatment_time_min")
     if not math.isnan(t) and not math.isnan(clin):
         parts.append(f"On {instance}, the {PRIMARY} plan delivers 25 beams in {t:.1f} min against "
@@ -215,7 +258,8 @@ def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> s
         parts.append(f"{PRIMARY}'s objective is {objective_vs_exact_pct(df, instance, PRIMARY):.1f} % above "
                      f"the exact solver's {ex:.3f} ({EXACT}, proven gap "
                      f"{fmt_number(100 * gap, '.1f')} %; paper: DQN "
-                     f"{paper.objective_vs_exact_pct(instance, 'dqn'):.0f} % above Gurobi).")
+                     f"{paper.objective_vs_exact_pct(instance, paper_name(PRIMARY)):.0f} % above "
+                     f"{paper.EXACT}).")
     if checks is not None and len(checks[checks["instance"] == instance]):
         c = checks[checks["instance"] == instance]
         bad = c[~c["passed"].astype(bool)]
@@ -234,14 +278,25 @@ def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> s
     return " ".join(parts)
 
 
+def method_mapping(methods: Sequence[str]) -> str:
+    """'The paper's DQN is `dqn`, its Gurobi is `cpsat`, ...; `ils` goes beyond the paper.'"""
+    ours = [(m, paper_name(m)) for m in methods]
+    mapped = [f"its {p} is `{m}`" for m, p in ours if p]
+    beyond = [f"`{m}`" for m, p in ours if not p]
+    text = ("Of the paper's methods, " + ", ".join(mapped) + ".") if mapped else ""
+    if beyond:
+        text += f" {', '.join(beyond)} go{'es' if len(beyond) == 1 else ''} beyond the paper."
+    return text.strip()
+
+
 def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFrame | None,
                  info: Mapping[str, Any], figures: Mapping[str, list[str]]) -> str:
     """Markdown text of the report (written by the caller, atomically)."""
     instances = list(dict.fromkeys(df["instance"]))
     methods = list(dict.fromkeys(df["method"]))
-    lim = limits_text(info["time_limits_s"])
+    lim = budgets_text(info.get("budgets", {}))
     L = ["# ckboo reproduction report", "",
-         f"Command: `{info['command']}` · seed {info['seed']} · time limits: {lim} · "
+         f"Command: `{info['command']}` · seeds {', '.join(map(str, info['seeds']))} · {lim} · "
          f"commit `{(info['git'].get('commit') or 'unknown')[:12]}`"
          + (" (uncommitted changes)" if info["git"].get("dirty") else "")
          + f" · {info['cpu']['model']} ({info['cpu']['logical_cores']} logical cores) · "
@@ -249,8 +304,7 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
          "Our patients are phantoms with a pencil-beam dose engine, the paper's are CHUM CT cases "
          "planned in a clinical system, so absolute values differ; the comparisons meant to transfer "
          "are the reduction of treatment time against the clinical path and the objective against "
-         "the exact solver. The paper's DQN is `dqn` (greedy decoding); its Gurobi MIQP is our "
-         "CP-SAT model `cpsat`; `ils`, `dqn-search` and `heuristic-ls` go beyond the paper. "
+         f"the exact solver. {method_mapping(methods)} "
          "Objectives are comparable within a patient only (our dose score and spread penalty "
          "K differ from the paper's).", ""]
     L += ["## Summary per patient", ""]
@@ -260,8 +314,8 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
           "Paper values copied from its Table 1.", ""]
     for inst in instances:
         L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
-        ex_gap = _value(df, inst, EXACT, "gap")
-        bound = _value(df, inst, EXACT, "bound")
+        ex_gap = _value(df, inst, _exact(), "gap")
+        bound = _value(df, inst, _exact(), "bound")
         L += ["Derived: treatment time and objective relative to the clinical path and the exact "
               "solver (negative = shorter/lower). Exact solver's proven gap: "
               f"{fmt_number(100 * ex_gap, '.1f')} % (bound {fmt_number(bound, '.3f')}).", ""]
@@ -313,6 +367,17 @@ def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:
     return plot_training(log, base, out_dir / "training.png", best_known=best_known_validation())
 
 
+def _training_dir(method: str) -> Path | None:
+    """Where a learned solver keeps its training log (its class's ``training_dir``)."""
+    from ckboo.registry import UnknownSolverError, solver_class
+
+    try:
+        d = getattr(solver_class(method), "training_dir", None)
+    except UnknownSolverError:
+        return None
+    return Path(d) if d is not None else None
+
+
 def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_figures: Sequence[Path]
                  ) -> dict[str, list[Path]]:
     """The report's figures by kind: the plan-quality ones already drawn, plus the training
@@ -322,39 +387,63 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
     figs: dict[str, list[Path]] = {k: [] for k in FIGURE_TITLES}
     figs["dvh"] = [p for p in plan_figures if p.name.startswith("dvh_")]
     figs["dose_wash"] = [p for p in plan_figures if p.name.startswith("dose_wash_")]
-    if PRIMARY in set(df["method"]):
-        from solvers.dqn import DEFAULT_CHECKPOINT
-
-        p = training_figure(out_dir, DEFAULT_CHECKPOINT.parent)
+    PRIMARY, REF = _primary(), _reference()
+    train_dir = _training_dir(PRIMARY)
+    if PRIMARY in set(df["method"]) and train_dir is not None:
+        p = training_figure(out_dir, train_dir)
         figs["training"] = [p] if p is not None else []
     for it in items[:MAX_TRAJECTORY_FIGURES]:
         if it.instance is None:
             continue
         rows = df[(df["instance"] == it.name) & (df["sequence"] != "")
-                  & df["method"].isin([PRIMARY, "clinical"])]
+                  & df["method"].isin([PRIMARY, REF])]
         seqs = {r["method"]: [int(v) for v in r["sequence"].split()] for _, r in rows.iterrows()}
         if PRIMARY in seqs:
-            seqs = dict(sorted(seqs.items(), key=lambda kv: kv[0] != "clinical"))  # DQN drawn on top
+            seqs = dict(sorted(seqs.items(), key=lambda kv: kv[0] != REF))  # DQN drawn on top
             figs["trajectory"].append(plot_trajectories(it.instance, seqs,
                                                         out_dir / f"trajectory_{it.name}.png"))
     return {FIGURE_TITLES[k]: v for k, v in figs.items()}
 
 
-def remove_stale(out_dir: Path, keep: Sequence[str]) -> list[Path]:
-    """Delete the files the previous run in ``out_dir`` listed in its run.json that this run did
-    not write again (e.g. a dose wash of a method no longer run). Nothing else is touched."""
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def file_hashes(out_dir: Path, names: Sequence[str]) -> dict[str, str]:
+    """Content hash of each file a run wrote (run.json records them for the next cleanup)."""
+    return {n: _sha256(Path(out_dir) / n) for n in sorted(names) if (Path(out_dir) / n).is_file()}
+
+
+def remove_stale(out_dir: Path, keep: Sequence[str]) -> list[str]:
+    """Delete the files the previous run in ``out_dir`` wrote that this run did not write again
+    (e.g. a dose wash of a method no longer run); returns warnings for what it left alone.
+
+    Only a run.json that this suite wrote (its ``format`` marker) is trusted, and only files
+    whose content still has the hash it recorded are deleted: a user's file, or one edited
+    since, stays."""
     import json
 
     prev = out_dir / "run.json"
     try:
-        listed = json.loads(prev.read_text()).get("files", [])
-    except (OSError, ValueError, AttributeError):
+        info = json.loads(prev.read_text())
+    except (OSError, ValueError):
         return []
+    if not isinstance(info, dict) or info.get("format") != RUN_MARKER:
+        return [f"{prev}: not written by this suite (no {RUN_MARKER!r} marker); no file removed"]
+    listed = info.get("files", [])
+    hashes = info.get("file_hashes", {})
+    if not isinstance(listed, list) or not isinstance(hashes, dict):
+        return [f"{prev}: unreadable file list; no file removed"]
     root = out_dir.resolve()
-    removed = []
-    for name in set(listed) - set(keep):
-        p = (out_dir / str(name)).resolve()
-        if root in p.parents and p.is_file():
-            p.unlink()
-            removed.append(p)
-    return removed
+    warnings = []
+    for name in sorted(set(map(str, listed)) - set(keep)):
+        p = (out_dir / name).resolve()
+        if root not in p.parents or not p.is_file():
+            continue
+        if hashes.get(name) != _sha256(p):
+            warnings.append(f"{p}: left alone, its content is not what the earlier run wrote")
+            continue
+        p.unlink()
+    return warnings

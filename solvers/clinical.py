@@ -16,6 +16,7 @@ import numpy as np
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution, make_solution
+from ckboo.stop import NO_LIMIT, Stop
 
 
 def serpentine_order(instance: Instance) -> list[int]:
@@ -47,8 +48,11 @@ def serpentine_order(instance: Instance) -> list[int]:
 class ClinicalPath(Solver):
     name = "clinical"
     optimizes = False
+    role = "reference"
+    paper_name = "Clinical"
+    color = "black"
 
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+    def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
         t0 = time.perf_counter()
         given = instance.clinical_order is not None
         order = list(instance.clinical_order) if given else serpentine_order(instance)

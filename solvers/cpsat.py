@@ -35,28 +35,44 @@ end node joined to home by a fixed edge and to every beam at cost 0.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from pathlib import Path
 
 import networkx as nx
 from ortools.sat.python import cp_model
 
+from ckboo.atomic import write_text_atomic
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution, make_solution
+from ckboo.stop import Stop, Tracker
+from ckboo.threads import job_threads
 from solvers.construct import NoFeasiblePath, SearchLimitReached
+from solvers.ils import DEFAULT_STOP as ILS_STOP
 from solvers.ils import ils_sequence
 
 DEFAULT_SCALE = 1e6
 FORMULATIONS = ("circuit", "lazy")
 
 
-class _Model:
-    """The shared part of both formulations: y, z, cardinality, dose and spread terms."""
+class OutOfTime(Exception):
+    """The wall limit passed while the model was being built."""
 
-    def __init__(self, inst: Instance, scale: float, cap: float | None):
+
+def _check(deadline: float | None) -> None:
+    if deadline is not None and time.perf_counter() >= deadline:
+        raise OutOfTime
+
+
+class _Model:
+    """The shared part of both formulations: y, z, cardinality, dose and spread terms.
+    Building counts against the wall limit: it stops with :class:`OutOfTime` at ``deadline``."""
+
+    def __init__(self, inst: Instance, scale: float, cap: float | None, deadline: float | None):
         self.inst = inst
+        self.deadline = deadline
         self.scale = scale
         self.m = cp_model.CpModel()
         self.beams = [int(b) for b in inst.beam_nodes]
@@ -69,6 +85,7 @@ class _Model:
         N = inst.n_beams
         if inst.spread_K > 0 and N >= 2:
             for ai, i in enumerate(self.beams):
+                _check(deadline)
                 for j in self.beams[ai + 1:]:
                     z = self.m.new_bool_var(f"z{i}_{j}")
                     self.z[i, j] = z
@@ -80,6 +97,7 @@ class _Model:
                         s = min(s, cap)
                     self.obj.append(self.coef(s) * z)
             for i in self.beams:
+                _check(deadline)
                 terms = [self.z[min(i, j), max(i, j)] for j in self.beams if j != i]
                 self.m.add(sum(terms) == (N - 1) * self.y[i])
 
@@ -93,11 +111,24 @@ class _Model:
         return self.coef(self.inst.dist[i, j])
 
 
-def _params(time_limit: float, workers: int, seed: int, log: bool) -> cp_model.CpSolver:
+INTERLEAVE_BATCH = 6  # fixed, so that the interleaved search does not depend on the worker count
+DEFAULT_STOP = Stop(deterministic_time=5.0)
+
+
+def _params(time_limit: float | None, deterministic_time: float | None, workers: int,
+            interleave: bool, seed: int, log: bool) -> cp_model.CpSolver:
     solver = cp_model.CpSolver()
     p = solver.parameters
-    p.max_time_in_seconds = max(0.01, time_limit)
+    if time_limit is not None:
+        p.max_time_in_seconds = max(0.01, time_limit)
+    if deterministic_time is not None:
+        p.max_deterministic_time = deterministic_time
     p.num_workers = workers
+    # Interleaved search is CP-SAT's deterministic parallel mode: with a fixed batch size its
+    # result does not depend on the number of threads (measured: 1 and 2 workers, same bound).
+    p.interleave_search = interleave
+    if interleave:
+        p.interleave_batch_size = INTERLEAVE_BATCH
     p.random_seed = seed
     # With 2 workers the default portfolio has no LP-heavy worker; add one so that the
     # circuit/subtour cuts and the RLT bound are used (visible in the log as cut counts).
@@ -105,6 +136,35 @@ def _params(time_limit: float, workers: int, seed: int, log: bool) -> cp_model.C
     p.log_search_progress = log
     p.log_to_stdout = False
     return solver
+
+
+def _solve_interruptibly(solver: cp_model.CpSolver, model: cp_model.CpModel) -> int:
+    """Solve in a helper thread while the main thread waits: Ctrl-C then reaches Python as
+    KeyboardInterrupt, stops the search and goes on to the runner. (CP-SAT's own SIGINT
+    handling would return the truncated search as if a limit had been reached, and the runner
+    would store it as a result.)"""
+    solver.parameters.catch_sigint_signal = False
+    out: dict[str, int] = {}
+    done = threading.Event()
+
+    def work() -> None:
+        try:
+            out["code"] = solver.solve(model)
+        finally:
+            done.set()
+
+    worker = threading.Thread(target=work, daemon=True)
+    worker.start()
+    try:
+        # wait on an Event, not Thread.join: an interrupted join can wrongly report the thread
+        # finished (CPython 3.11), and the process would then exit under a running search
+        while not done.wait(0.05):
+            pass
+    except KeyboardInterrupt:
+        solver.stop_search()
+        done.wait()
+        raise
+    return out["code"]
 
 
 def _sequence_from_successors(inst: Instance, succ: dict[int, int]) -> list[int]:
@@ -117,15 +177,29 @@ def _sequence_from_successors(inst: Instance, succ: dict[int, int]) -> list[int]
 
 @register
 class CpSatSolver(Solver):
-    name = "cpsat"
+    """Default budget: 5 units of CP-SAT's deterministic time (about 10 s of search on these
+    2 cores) in its interleaved, deterministic search, after an ILS warm start with the ``ils``
+    default work budget: the same objective, bound and sequence on any machine. With a wall
+    limit only (a timing study) it runs CP-SAT's parallel portfolio instead, and the warm start
+    gets at most ``hint_fraction`` of the time. Either way the wall limit counts everything:
+    the warm start, building the model (which stops at the limit on large instances) and the
+    search."""
 
-    def __init__(self, formulation: str = "circuit", workers: int = 2, hint: bool = True,
+    name = "cpsat"
+    role = "exact"
+    paper_name = "Gurobi"
+    color = "tab:purple"
+    default_stop = DEFAULT_STOP
+
+    def __init__(self, formulation: str = "circuit", workers: int | None = None, hint: bool = True,
                  hint_fraction: float = 0.2, coupling: bool = True,
                  scale: float = DEFAULT_SCALE, log_path: str | Path | None = None) -> None:
         if formulation not in FORMULATIONS:
-            raise ValueError(f"cpsat: formulation must be one of {FORMULATIONS}, got {formulation!r}")
-        if workers < 1:
-            raise ValueError(f"cpsat: workers must be >= 1, got {workers}")
+            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
+        if workers is not None and workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        if not 0 < hint_fraction <= 1:
+            raise ValueError(f"hint_fraction must be in (0, 1], got {hint_fraction}")
         self.formulation = formulation
         self.workers = workers
         self.hint = hint
@@ -135,15 +209,20 @@ class CpSatSolver(Solver):
         self.log_path = Path(log_path) if log_path else None
 
     # ------------------------------------------------------------------------------------
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+    def solve(self, instance: Instance, stop: Stop = DEFAULT_STOP, seed: int = 0) -> Solution:
         t0 = time.perf_counter()
-        deadline = t0 + time_limit
+        tracker = stop.start(t0)
+        self._tracker = tracker
         inst = instance
         warm: list[int] | None = None
-        extras: dict = {"formulation": self.formulation}
+        extras: dict = {"formulation": self.formulation,
+                        "search": "interleaved" if stop.kind == "work" else "portfolio"}
         if self.hint:
+            hint_stop = ILS_STOP
+            if stop.kind != "work" and stop.time_limit_s is not None:
+                hint_stop = ILS_STOP.with_wall_cap(self.hint_fraction * stop.time_limit_s)
             try:
-                warm, _ = ils_sequence(inst, time_limit=self.hint_fraction * time_limit, seed=seed)
+                warm, _ = ils_sequence(inst, tracker.child(hint_stop), seed=seed)
             except NoFeasiblePath as exc:
                 return make_solution(inst, self.name, None, status="infeasible",
                                      wall_time_s=time.perf_counter() - t0, seed=seed,
@@ -153,15 +232,20 @@ class CpSatSolver(Solver):
         cap = evaluate(inst, warm).total if warm is not None else None
         extras["hint_objective"] = cap
         log_lines: list[str] = []
-        if self.formulation == "circuit":
-            status, seq, bound = self._solve_circuit(inst, cap, warm, deadline, seed, log_lines)
-        else:
-            status, seq, bound, rounds = self._solve_lazy(inst, cap, warm, deadline, seed,
-                                                          log_lines)
-            extras["lazy_rounds"] = rounds
+        bound = None
+        try:
+            if self.formulation == "circuit":
+                status, seq, bound = self._solve_circuit(inst, cap, warm, tracker, seed, log_lines)
+            else:
+                status, seq, bound, rounds = self._solve_lazy(inst, cap, warm, tracker, seed,
+                                                              log_lines)
+                extras["lazy_rounds"] = rounds
+        except OutOfTime:
+            status, seq = "unknown", None
+            extras["reason"] = "the wall limit passed while the model was being built or solved"
+        extras["stopped_by"] = tracker.stopped_by or ("time" if tracker.out_of_time() else "completed")
         if self.log_path is not None:
-            self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            self.log_path.write_text("\n".join(log_lines) + "\n", encoding="utf-8")
+            write_text_atomic(self.log_path, "\n".join(log_lines) + "\n")
         if status == "infeasible":
             return make_solution(inst, self.name, None, status="infeasible",
                                  wall_time_s=time.perf_counter() - t0, seed=seed,
@@ -174,9 +258,9 @@ class CpSatSolver(Solver):
             elif status == "unknown":
                 status = "feasible"
         if seq is None:
+            extras.setdefault("reason", "no solution within the limits")
             return make_solution(inst, self.name, None, status="unknown",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={**extras, "reason": "no solution within the time limit"})
+                                 wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
         obj = evaluate(inst, seq).total
         if bound is not None:
             bound = min(bound, obj)
@@ -186,26 +270,42 @@ class CpSatSolver(Solver):
                              wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
 
     # ------------------------------------------------------------------------------------
-    def _run(self, model: cp_model.CpModel, deadline: float, seed: int, log_lines: list[str]
+    def _run(self, model: cp_model.CpModel, tracker: Tracker, seed: int, log_lines: list[str]
              ) -> tuple[cp_model.CpSolver, int]:
-        solver = _params(deadline - time.perf_counter(), self.workers, seed,
-                         self.log_path is not None)
+        stop = tracker.stop
+        left = tracker.remaining()
+        if left <= 0:
+            raise OutOfTime
+        dtime = stop.deterministic_time
+        if dtime is not None:  # a work budget: what earlier rounds used is spent
+            dtime = max(1e-3, dtime - self._dtime_used)
+        workers = self.workers or job_threads()
+        solver = _params(None if math.isinf(left) else left, dtime, workers,
+                         stop.kind == "work", seed, self.log_path is not None)
         if self.log_path is not None:
             solver.log_callback = log_lines.append
-        return solver, solver.solve(model)
+        code = _solve_interruptibly(solver, model)
+        used = float(solver.response_proto.deterministic_time)
+        self._dtime_used += used
+        if code in (cp_model.FEASIBLE, cp_model.UNKNOWN):
+            tracker.stopped_by = ("deterministic_time" if dtime is not None and used >= 0.95 * dtime
+                                  else "time")
+        return solver, code
 
     def _bound(self, solver: cp_model.CpSolver, code: int) -> float | None:
         if code in (cp_model.OPTIMAL, cp_model.FEASIBLE) or solver.best_objective_bound > -1e300:
             return float(solver.best_objective_bound) / self.scale
         return None
 
-    def _solve_circuit(self, inst: Instance, cap, warm, deadline, seed, log_lines):
-        mod = _Model(inst, self.scale, cap)
+    def _solve_circuit(self, inst: Instance, cap, warm, tracker, seed, log_lines):
+        self._dtime_used = 0.0
+        mod = _Model(inst, self.scale, cap, tracker.deadline)
         m = mod.m
         nodes = [inst.home, *mod.beams]
         x: dict[tuple[int, int], cp_model.IntVar] = {}
         arcs = []
         for i in nodes:
+            _check(mod.deadline)
             for j in nodes:
                 # open paths: the closing arc into home is fictitious, free and always allowed
                 free_return = j == inst.home and not inst.return_home
@@ -217,7 +317,9 @@ class CpSatSolver(Solver):
             arcs.append((b, b, mod.y[b].Not()))
         m.add_circuit(arcs)
         if self.coupling and inst.n_beams >= 2:
-            for (i, j), lit in x.items():
+            for n_arcs, ((i, j), lit) in enumerate(x.items()):
+                if n_arcs % 4096 == 0:
+                    _check(mod.deadline)
                 if i < j and (j, i) in x:
                     for k in (i, j):
                         if k != inst.home:
@@ -231,9 +333,11 @@ class CpSatSolver(Solver):
             used = set(zip(path[:-1], path[1:], strict=True))
             for key, lit in x.items():
                 m.add_hint(lit, key in used)
+            _check(mod.deadline)
             for (i, j), z in mod.z.items():
                 m.add_hint(z, i in chosen and j in chosen)
-        solver, code = self._run(m, deadline, seed, log_lines)
+        _check(mod.deadline)
+        solver, code = self._run(m, tracker, seed, log_lines)
         if code == cp_model.INFEASIBLE:
             return "infeasible", None, None
         if code == cp_model.MODEL_INVALID:
@@ -245,14 +349,16 @@ class CpSatSolver(Solver):
         seq = _sequence_from_successors(inst, succ)
         return ("optimal" if code == cp_model.OPTIMAL else "feasible"), seq, bound
 
-    def _solve_lazy(self, inst: Instance, cap, warm, deadline, seed, log_lines):
-        mod = _Model(inst, self.scale, cap)
+    def _solve_lazy(self, inst: Instance, cap, warm, tracker, seed, log_lines):
+        self._dtime_used = 0.0
+        mod = _Model(inst, self.scale, cap, tracker.deadline)
         m = mod.m
         home = inst.home
         end = inst.n_nodes  # dummy end node of open paths
         nodes = [home, *mod.beams]
         x: dict[tuple[int, int], cp_model.IntVar] = {}
         for ai, i in enumerate(nodes):
+            _check(mod.deadline)
             for j in nodes[ai + 1:]:
                 if not inst.allowed[i, j]:
                     continue
@@ -297,9 +403,10 @@ class CpSatSolver(Solver):
         bound = None
         while True:
             rounds += 1
-            if time.perf_counter() >= deadline:
+            if tracker.out_of_time() or (tracker.stop.deterministic_time is not None and
+                                         self._dtime_used >= tracker.stop.deterministic_time):
                 return "unknown", None, bound, rounds
-            solver, code = self._run(m, deadline, seed, log_lines)
+            solver, code = self._run(m, tracker, seed, log_lines)
             if code == cp_model.INFEASIBLE:
                 return "infeasible", None, None, rounds
             if code == cp_model.MODEL_INVALID:

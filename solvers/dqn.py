@@ -4,19 +4,25 @@ heuristic, for a fair comparison).
 
 The network is loaded once per process from the shipped checkpoint
 (``solvers/checkpoints/dqn.pt``) or from ``checkpoint=...``; torch is imported only when a DQN
-solver runs.
+solver runs. Inference runs on one torch thread (set, then restored): for a batch this small,
+more threads only add synchronization, and on a busy machine they made it ten times slower.
+The job store's key holds the checkpoint's content hash, so a new checkpoint is a new job.
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution, make_solution
+from ckboo.stop import NO_LIMIT, Stop
+from ckboo.threads import torch_threads
 from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
 from solvers.ils import polish
@@ -32,31 +38,56 @@ def _network(path: str):
     return net
 
 
+@lru_cache(maxsize=4)
+def _file_sha256(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+INFERENCE_THREADS = 1
+SEARCH_STOP = Stop(max_stall=100, max_iterations=2000)
+
+
 def _dead_end(instance: Instance, solver: str, t0: float, seed: int, why: str) -> Solution:
     """Decoding hit a forbidden-edge dead end: infeasible if the backtracking search proves
     that no path exists, unknown otherwise."""
-    proof = NearestNHeuristic().solve(instance, time_limit=5.0, seed=seed)
+    proof = NearestNHeuristic().solve(instance, Stop(time_limit_s=5.0), seed=seed)
     status = "infeasible" if proof.status == "infeasible" else "unknown"
     reason = proof.extras.get("reason", why) if status == "infeasible" else why
     return make_solution(instance, solver, None, status=status,
                          wall_time_s=time.perf_counter() - t0, seed=seed, extras={"reason": reason})
 
 
+class _CheckpointSolver(Solver):
+    checkpoint: str
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"checkpoint_sha256": _file_sha256(self.checkpoint)}
+
+
 @register
-class DqnGreedy(Solver):
+class DqnGreedy(_CheckpointSolver):
+    """The paper's DQN: one greedy rollout (no budget to spend; a wall limit is not checked
+    inside the 0.05 s decode)."""
+
     name = "dqn"
+    role = "learned"
+    paper_name = "DQN"
+    color = "tab:blue"
+    headline = True
+    training_dir = DEFAULT_CHECKPOINT.parent  # the shipped checkpoint's log (report Figure 4)
 
     def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT) -> None:
         self.checkpoint = str(checkpoint)
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+    def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
         from ckboo.rl.policy import greedy_decode
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
         try:
-            seq = greedy_decode(net, [instance])[0]
+            with torch_threads(INFERENCE_THREADS):
+                seq = greedy_decode(net, [instance])[0]
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         return make_solution(instance, self.name, seq, status="feasible",
@@ -65,35 +96,39 @@ class DqnGreedy(Solver):
 
 
 @register
-class DqnSearch(Solver):
+class DqnSearch(_CheckpointSolver):
     """Best of ``k`` rollouts (the greedy one and k - 1 Boltzmann samples in one batch),
-    then the ILS polish on the best: it stops after ``max_stall`` kicks without improvement
-    (so the result depends on the seed, not the machine), or when the whole solve reaches
-    ``budget_s`` seconds (the issue's 1 s per instance; 0.95 leaves room for packaging).
-    k = 8 and max_stall = 100 measured best on the validation set among (16, 50), (16, 100),
-    (32, 50), (8, 100): mean gap to the best known 0.10 %."""
+    then the ILS polish on the best, until the stop says so. Default budget: 100 kicks without
+    improvement or 2,000 in all (work, so the result depends on the seed, not the machine).
+    k = 8 and stall 100 measured best on the validation set among (16, 50), (16, 100),
+    (32, 50), (8, 100): mean gap to the best known 0.10 %. A wall limit counts the rollouts."""
 
     name = "dqn-search"
+    role = "learned"
+    color = "tab:cyan"
+    default_stop = SEARCH_STOP
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 8, tau: float = 0.01,
-                 budget_s: float = 0.95, max_stall: int = 100) -> None:
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 8, tau: float = 0.01
+                 ) -> None:
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
         self.checkpoint, self.k, self.tau = str(checkpoint), k, tau
-        self.budget_s, self.max_stall = budget_s, max_stall
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+    def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
         from ckboo.rl.policy import sample_decode
 
         t0 = time.perf_counter()
+        tracker = stop.start(t0)
         net = _network(self.checkpoint)
         try:
-            seqs = sample_decode(net, instance, self.k, self.tau, seed)
+            with torch_threads(INFERENCE_THREADS):
+                seqs = sample_decode(net, instance, self.k, self.tau, seed)
         except ValueError as exc:
             return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
         best = min(seqs, key=lambda s: evaluate(instance, s).total)
         rollout_obj = evaluate(instance, best).total
-        budget = max(0.0, min(self.budget_s, time_limit) - (time.perf_counter() - t0))
-        seq, stats = polish(instance, best, time_limit=budget, seed=seed, max_stall=self.max_stall)
+        seq, stats = polish(instance, best, tracker, seed=seed)
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
                              extras={"rollouts": len(seqs), "rollout_objective": rollout_obj,
@@ -102,23 +137,22 @@ class DqnSearch(Solver):
 
 @register
 class HeuristicLocalSearch(Solver):
-    """The greedy heuristic followed by the same polish as ``dqn-search`` (same stall count,
-    same total budget)."""
+    """The greedy heuristic followed by the same polish as ``dqn-search`` (same default
+    budget), for a fair comparison of the two starts."""
 
     name = "heuristic-ls"
+    role = "heuristic"
+    color = "tab:brown"
+    default_stop = SEARCH_STOP
 
-    def __init__(self, budget_s: float = 0.95, max_stall: int = 100) -> None:
-        self.budget_s, self.max_stall = budget_s, max_stall
-
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
-        t0 = time.perf_counter()
+    def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
+        tracker = stop.start()
 
         def build():
-            start = NearestNHeuristic().solve(instance, time_limit=time_limit, seed=seed)
+            cap = Stop(time_limit_s=stop.time_limit_s)
+            start = NearestNHeuristic().solve(instance, cap, seed=seed)
             first = sequence_or_raise(start)
-            budget = max(0.0, min(self.budget_s, time_limit) - (time.perf_counter() - t0))
-            seq, stats = polish(instance, first, time_limit=budget, seed=seed,
-                                max_stall=self.max_stall)
+            seq, stats = polish(instance, first, tracker, seed=seed)
             return seq, {"start_objective": start.objective, **stats}
 
         return packaged(instance, self.name, seed, build)

@@ -12,13 +12,12 @@ the remaining candidates follow, ranked by the same score, so a dead end backtra
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution
+from ckboo.stop import NO_LIMIT, Stop
 from solvers.construct import build_sequence, packaged
 
 DEFAULT_N_NEAREST = 10
@@ -36,7 +35,13 @@ def step_costs(instance: Instance, cur: int, partial: list[int], cand: np.ndarra
 
 @register
 class NearestNHeuristic(Solver):
+    """Deterministic by construction: the default stop has no limit (a wall limit, when given,
+    bounds the backtracking search of instances with forbidden edges)."""
+
     name = "heuristic"
+    role = "heuristic"
+    paper_name = "Heuristic"
+    color = "tab:orange"
 
     def __init__(self, n_nearest: int = DEFAULT_N_NEAREST) -> None:
         if n_nearest < 1:
@@ -53,8 +58,8 @@ class NearestNHeuristic(Solver):
         order_tail = tail[np.argsort(step_costs(instance, cur, partial, tail), kind="stable")]
         return np.concatenate([order_head, order_tail])
 
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
-        deadline = time.perf_counter() + time_limit
+    def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
+        deadline = stop.start().deadline
 
         def build() -> tuple[list[int], dict]:
             seq = build_sequence(instance, lambda c, p, cand: self.rank(instance, c, p, cand),

@@ -8,8 +8,9 @@
    - 2-opt on the order;
    - or-opt: move a segment of 2 or 3 consecutive beams elsewhere, possibly reversed.
 3. Perturbation by a few random exchanges, then local search again; the best tour is kept and
-   each kick starts from it. Stops at the time limit or after ``max_stall`` kicks that did not
-   improve the best (then the result depends on the seed only, not on the machine's speed).
+   each kick starts from it. Stops as its :class:`ckboo.stop.Stop` says: after ``max_stall``
+   kicks that did not improve the best or ``max_iterations`` kicks in all (then the result
+   depends on the seed only, not on the machine's speed), or at the wall limit.
 
 Forbidden edges are infinite entries of the distance matrix, so no move that uses one is ever
 accepted. When the instance does not return home, a dummy end node at distance 0 from every
@@ -21,6 +22,7 @@ solvers use it, and ``cpsat`` uses :func:`ils_sequence` for its warm start.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 
@@ -29,10 +31,11 @@ import numpy as np
 from ckboo.instance import Instance
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution
+from ckboo.stop import Stop, Tracker
 from solvers.construct import packaged, sequence_or_raise
 
 EPS = 1e-12
-DEFAULT_MAX_STALL = 300
+DEFAULT_STOP = Stop(max_stall=300, max_iterations=5000)
 
 
 class TourState:
@@ -245,57 +248,56 @@ def cheapest_insertion(instance: Instance) -> list[int] | None:
     return st.seq
 
 
-def _feasible_start(instance: Instance) -> list[int]:
+def _feasible_start(instance: Instance, tracker: Tracker) -> list[int]:
     seq = cheapest_insertion(instance)
     if seq is None:  # forbidden edges: fall back on the backtracking greedy
         from solvers.heuristic import NearestNHeuristic
 
-        seq = sequence_or_raise(NearestNHeuristic().solve(instance, time_limit=10.0, seed=0))
+        left = tracker.remaining()
+        cap = Stop(time_limit_s=left if math.isfinite(left) and left > 0 else None)
+        seq = sequence_or_raise(NearestNHeuristic().solve(instance, cap, seed=0))
     return seq
 
 
-def polish(instance: Instance, sequence: Sequence[int], *, time_limit: float = 10.0, seed: int = 0,
-           max_stall: int = DEFAULT_MAX_STALL, kicks: bool = True) -> tuple[list[int], dict]:
-    """Local search (and, with ``kicks``, iterated local search) from ``sequence``."""
-    t0 = time.perf_counter()
-    deadline = t0 + time_limit
+def polish(instance: Instance, sequence: Sequence[int], tracker: Tracker, *, seed: int = 0,
+           kicks: bool = True) -> tuple[list[int], dict]:
+    """Local search (and, with ``kicks``, iterated local search) from ``sequence`` until
+    ``tracker``'s stop says so: each kick is one iteration."""
     rng = np.random.default_rng(seed)
     st = TourState(instance, sequence)
     start_cost = st.cost
-    st.descend(deadline)
+    st.descend(tracker.deadline)
     best_seq, best_cost = list(st.seq), st.cost
-    n_kicks = stall = 0
-    while kicks and stall < max_stall and time.perf_counter() < deadline:
+    tracker.best = best_cost
+    while kicks and not tracker.done():
         st.kick(rng, int(rng.integers(2, 5)))
-        st.descend(deadline)
-        n_kicks += 1
+        st.descend(tracker.deadline)
         if st.cost < best_cost - 1e-9:
-            best_seq, best_cost, stall = list(st.seq), st.cost, 0
+            best_seq, best_cost = list(st.seq), st.cost
         else:
-            stall += 1
             st.set_sequence(best_seq)
-    stats = {"start_objective": start_cost, "kicks": n_kicks,
-             "stopped_by": "stall" if stall >= max_stall else ("time" if kicks else "descent"),
-             "time_s": time.perf_counter() - t0}
+        tracker(best_cost)
+    if not kicks:
+        tracker.out_of_time()
+    stats = {"start_objective": start_cost, "kicks": tracker.iterations,
+             "stopped_by": tracker.stopped_by or "descent", "time_s": tracker.elapsed()}
     return best_seq, stats
 
 
-def ils_sequence(instance: Instance, *, time_limit: float, seed: int,
-                 max_stall: int = DEFAULT_MAX_STALL) -> tuple[list[int], dict]:
-    t0 = time.perf_counter()
-    start = _feasible_start(instance)
-    seq, stats = polish(instance, start, time_limit=max(0.0, time_limit - (time.perf_counter() - t0)),
-                        seed=seed, max_stall=max_stall)
-    return seq, stats
+def ils_sequence(instance: Instance, tracker: Tracker, *, seed: int) -> tuple[list[int], dict]:
+    start = _feasible_start(instance, tracker)
+    return polish(instance, start, tracker, seed=seed)
 
 
 @register
 class IteratedLocalSearch(Solver):
+    """Default budget: stop after 300 kicks without improvement, or 5,000 kicks in all."""
+
     name = "ils"
+    role = "heuristic"
+    color = "tab:green"
+    default_stop = DEFAULT_STOP
 
-    def __init__(self, max_stall: int = DEFAULT_MAX_STALL) -> None:
-        self.max_stall = max_stall
-
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
-        return packaged(instance, self.name, seed, lambda: ils_sequence(
-            instance, time_limit=time_limit, seed=seed, max_stall=self.max_stall))
+    def solve(self, instance: Instance, stop: Stop = DEFAULT_STOP, seed: int = 0) -> Solution:
+        tracker = stop.start()
+        return packaged(instance, self.name, seed, lambda: ils_sequence(instance, tracker, seed=seed))

@@ -16,21 +16,29 @@ from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, register
 from ckboo.solution import Solution, make_solution
+from ckboo.stop import NO_LIMIT, Stop
 from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
 
 
 @register
 class RandomSampling(Solver):
+    """Deterministic given the seed: ``n_samples`` draws (a wall limit, when given, may end the
+    sampling early)."""
+
     name = "random"
+    role = "baseline"
+    paper_name = "Random"
+    color = "tab:gray"
 
     def __init__(self, n_samples: int = 50) -> None:
         if n_samples < 1:
             raise ValueError(f"random: n_samples must be >= 1, got {n_samples}")
         self.n_samples = n_samples
 
-    def solve(self, instance: Instance, *, time_limit: float, seed: int) -> Solution:
+    def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
         t0 = time.perf_counter()
-        deadline = t0 + time_limit
+        tracker = stop.start(t0)
+        deadline = tracker.deadline
         rng = np.random.default_rng(seed)
 
         def rank(_cur: int, _partial: list[int], cand: np.ndarray) -> np.ndarray:
@@ -46,7 +54,7 @@ class RandomSampling(Solver):
             for _ in range(self.n_samples):
                 seq = draw()
                 samples.append((evaluate(instance, seq).total, seq))
-                if time.perf_counter() > deadline:
+                if tracker.out_of_time():
                     break
         except NoFeasiblePath as exc:
             return make_solution(instance, self.name, None, status="infeasible",
@@ -61,5 +69,7 @@ class RandomSampling(Solver):
         best = samples[int(np.argmin(objs))][1]
         return make_solution(
             instance, self.name, best, status="feasible", wall_time_s=time.perf_counter() - t0,
-            seed=seed, extras={"n_samples": len(samples), "best": float(objs.min()),
-                               "worst": float(objs.max()), "mean": float(objs.mean())})
+            seed=seed, extras={"n_samples": len(samples),
+                               "stopped_by": tracker.stopped_by or "completed",
+                               "best": float(objs.min()), "worst": float(objs.max()),
+                               "mean": float(objs.mean())})

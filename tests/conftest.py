@@ -88,7 +88,7 @@ def boom_solver(monkeypatch) -> str:
     class Boom(registry.Solver):
         name = "boom"
 
-        def solve(self, instance, *, time_limit, seed):
+        def solve(self, instance, stop=None, seed=0):
             raise RuntimeError("solver exploded")
 
     monkeypatch.setitem(registry._REGISTRY, "boom", Boom)

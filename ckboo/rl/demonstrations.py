@@ -28,9 +28,10 @@ class Demonstration:
 
 
 def expert_sequence(instance: Instance, max_stall: int) -> list[int]:
+    from ckboo.stop import Stop
     from solvers.ils import ils_sequence
 
-    seq, _ = ils_sequence(instance, time_limit=60.0, seed=0, max_stall=max_stall)
+    seq, _ = ils_sequence(instance, Stop(max_stall=max_stall).start(), seed=0)
     return seq
 
 

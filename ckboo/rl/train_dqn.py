@@ -42,14 +42,14 @@ import solvers  # noqa: F401  (registers the baselines)
 from ckboo.atomic import write_text_atomic
 from ckboo.figures import plot_training
 from ckboo.generator import instance_set, random_instance, training_instance
-from ckboo.objective import evaluate
-from ckboo.registry import make_solver
+from ckboo.harness import SolverSpec, solve_all
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
-from ckboo.rl.demonstrations import expert_sequence, make_demonstrations, margin_loss
+from ckboo.rl.demonstrations import make_demonstrations, margin_loss
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
+from ckboo.stop import Stop
 
 
 @dataclass
@@ -132,9 +132,12 @@ class InstanceStore:
 
 
 def baselines(val, expert_max_stall: int) -> dict[str, float]:
-    rnd = [make_solver("random").solve(i, time_limit=10, seed=0).extras for i in val]
-    heur = [make_solver("heuristic").solve(i, time_limit=10, seed=0).objective for i in val]
-    expert = [evaluate(i, expert_sequence(i, expert_max_stall)).total for i in val]
+    """Random, the heuristic and the demonstrator on ``val``, through the one runner."""
+    res = solve_all(val, [SolverSpec("random"), SolverSpec("heuristic"),
+                          SolverSpec("ils", stops=(Stop(max_stall=expert_max_stall),), label="expert")])
+    rnd = [s.extras for s in res.solutions("random")]
+    heur = [s.objective for s in res.solutions("heuristic")]
+    expert = [s.objective for s in res.solutions("expert")]
     return {"heuristic": float(np.mean(heur)), "random_best": float(np.mean([r["best"] for r in rnd])),
             "random_worst": float(np.mean([r["worst"] for r in rnd])),
             "random_mean": float(np.mean([r["mean"] for r in rnd])), "expert": float(np.mean(expert))}

@@ -13,20 +13,20 @@ from tests.conftest import assert_table1_recomputable
 
 
 def test_paper_values_as_published():
-    assert paper.table1("patient1", "dqn")["objective"] == 3.53
-    assert paper.table1("patient2", "cpsat")["exec_time_s"] == 3600.0
-    assert paper.table1("patient3", "ils") is None
-    assert paper.time_reduction_pct("patient1", "dqn") == pytest.approx(100 * (1 - 35 / 54))
-    assert paper.objective_vs_exact_pct("patient2", "dqn") == pytest.approx(100 * (4.18 / 3.18 - 1))
-    assert math.isnan(paper.objective_vs_exact_pct("patient1", "clinical"))
-    assert paper.table2_value("patient3", "clinical", "Target", "Dmax") == 99.1
-    assert paper.table2_value("patient2", "dqn", "Esophagus", "Dmax") == 1.88
-    assert paper.table2_value("patient1", "heuristic", "Heart", "Dmean") == 0.5
-    assert math.isnan(paper.table2_value("patient1", "dqn", "Esophagus", "Dmax"))
-    assert math.isnan(paper.table2_value("patient1", "ils", "Target", "D95"))
+    assert paper.table1("patient1", "DQN")["objective"] == 3.53
+    assert paper.table1("patient2", "Gurobi")["exec_time_s"] == 3600.0
+    assert paper.table1("patient3", "ILS") is None
+    assert paper.time_reduction_pct("patient1", "DQN") == pytest.approx(100 * (1 - 35 / 54))
+    assert paper.objective_vs_exact_pct("patient2", "DQN") == pytest.approx(100 * (4.18 / 3.18 - 1))
+    assert math.isnan(paper.objective_vs_exact_pct("patient1", "Clinical"))
+    assert paper.table2_value("patient3", "Clinical", "Target", "Dmax") == 99.1
+    assert paper.table2_value("patient2", "DQN", "Esophagus", "Dmax") == 1.88
+    assert paper.table2_value("patient1", "Heuristic", "Heart", "Dmean") == 0.5
+    assert math.isnan(paper.table2_value("patient1", "DQN", "Esophagus", "Dmax"))
+    assert math.isnan(paper.table2_value("patient1", "ILS", "Target", "D95"))
     # the paper's stated reductions are its Table 1 minutes, rounded
     for p, pct in paper.STATED_TIME_REDUCTION_PCT.items():
-        assert abs(paper.time_reduction_pct(p, "dqn") - pct) < 2.5
+        assert abs(paper.time_reduction_pct(p, "DQN") - pct) < 2.5
 
 
 def _run(args, capsys):
@@ -46,7 +46,9 @@ def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsy
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     assert {"table1.csv", "report.md", "run.json", "training.png", "trajectory_patient1.png"} <= set(
         info["files"])
-    assert info["seed"] == 0 and info["time_limits_s"]["dqn"] == 2.0 and info["fmo"] is False
+    assert info["seeds"] == [0] and info["fmo"] is False and info["format"] == report.RUN_MARKER
+    assert info["budgets"]["dqn"]["time_limit_s"] == 2.0 and info["budgets"]["dqn"]["kind"] == "time"
+    assert set(info["file_hashes"]) == set(info["files"]) - {"run.json"}
     assert info["versions"]["torch"].startswith("2.13.0") and info["cpu"]["logical_cores"] >= 1
     assert info["wall_s"]["total"] > 0 and info["exit_code"] == 0
     df = pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""])
@@ -74,14 +76,20 @@ def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsy
 
 
 def test_exact_time_limit_and_paper_budget(tmp_path, capsys):
-    from ckboo.cli import build_parser, time_limits
+    from ckboo.cli import build_parser, solver_specs
+    from ckboo.stop import Stop
 
-    a = build_parser().parse_args(["--paper"])
-    assert time_limits(a, ["cpsat", "dqn"]) == {"cpsat": 3600.0, "dqn": 10.0}
-    a = build_parser().parse_args(["--time-limit", "3", "--exact-time-limit", "7"])
-    assert time_limits(a, ["cpsat", "ils"]) == {"cpsat": 7.0, "ils": 3.0}
+    def stops(argv):
+        return {s.name: s.stops for s in solver_specs(build_parser().parse_args(argv))}
+
+    # default: each solver's own work budget; --paper: the exact solver gets 3600 s of wall clock
+    assert stops(["--solvers", "cpsat,dqn"]) == {"cpsat": (), "dqn": ()}
+    assert stops(["--paper", "--solvers", "cpsat,dqn"]) == {"cpsat": (Stop(time_limit_s=3600.0),),
+                                                             "dqn": ()}
+    assert stops(["--time-limit", "3", "--exact-time-limit", "7", "--solvers", "cpsat,ils"]) == {
+        "cpsat": (Stop(time_limit_s=7.0),), "ils": (Stop(time_limit_s=3.0),)}
     code, _, err = _run(["--patients", "patient1", "--exact-time-limit", "0"], capsys)
-    assert code == 2 and "--exact-time-limit must be > 0 (value: 0.0)" in err
+    assert code == 2 and "--exact-time-limit must be a finite number of seconds > 0 (value: 0.0)" in err
 
 
 def test_failed_solver_is_in_the_report_and_exit_nonzero(tmp_path, capsys, boom_solver):

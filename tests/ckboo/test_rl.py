@@ -13,6 +13,7 @@ from ckboo.rl.env import BatchEnv, BooEnv, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, sample_decode
 from ckboo.rl.replay import PrioritizedReplay, SumTree
+from ckboo.stop import Stop
 
 SMALL = ModelConfig(dim=16, heads=2, layers=1, ffn=32)
 
@@ -187,7 +188,7 @@ def test_demonstrations_are_deterministic_and_evaluated():
     for d in a:
         inst = random_instance(d.seed)
         assert evaluate(inst, list(d.sequence)).total == d.objective
-        heur = make_solver("heuristic").solve(inst, time_limit=5, seed=0).objective
+        heur = make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).objective
         assert d.objective < heur  # the expert is worth imitating
 
 
@@ -198,7 +199,7 @@ def test_margin_loss_training_imitates_the_expert():
     torch.manual_seed(0)
     cfg = GeneratorConfig(n_beam_nodes=20, n_beams=5)
     insts = [random_instance(s, cfg) for s in range(8)]
-    seqs = torch.tensor([ils_sequence(i, time_limit=5, seed=0, max_stall=5)[0] for i in insts])
+    seqs = torch.tensor([ils_sequence(i, Stop(max_stall=5).start(), seed=0)[0] for i in insts])
     rows = torch.arange(8).repeat_interleave(5)
     t = torch.arange(5).repeat(8)
     s = State.from_prefixes(stack_instances([insts[i] for i in rows.tolist()]), seqs[rows], t)

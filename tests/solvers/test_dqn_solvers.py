@@ -19,19 +19,19 @@ def test_dqn_solvers_return_feasible_sequences_of_any_size(ckpt, nodes, N):
     inst = random_instance(nodes, GeneratorConfig(n_beam_nodes=nodes, n_beams=N))
     for name, params in (("dqn", {"checkpoint": ckpt}), ("dqn-search", {"checkpoint": ckpt}),
                          ("heuristic-ls", {})):
-        s = make_solver(name, **params).solve(inst, time_limit=5, seed=0)
+        s = make_solver(name, **params).solve(inst, seed=0)
         assert s.status == "feasible" and len(s.sequence) == N
         assert s.breakdown == evaluate(inst, s.sequence)
 
 
 def test_search_and_polish_never_worse_than_their_starts(ckpt):
     inst = random_instance(4, GeneratorConfig(n_beam_nodes=50, n_beams=12))
-    greedy = make_solver("dqn", checkpoint=ckpt).solve(inst, time_limit=5, seed=0)
-    search = make_solver("dqn-search", checkpoint=ckpt).solve(inst, time_limit=5, seed=0)
+    greedy = make_solver("dqn", checkpoint=ckpt).solve(inst, seed=0)
+    search = make_solver("dqn-search", checkpoint=ckpt).solve(inst, seed=0)
     assert search.objective <= search.extras["rollout_objective"] <= greedy.objective + 1e-12
-    hls = make_solver("heuristic-ls").solve(inst, time_limit=5, seed=0)
+    hls = make_solver("heuristic-ls").solve(inst, seed=0)
     assert hls.objective <= hls.extras["start_objective"]
-    again = make_solver("dqn-search", checkpoint=ckpt).solve(inst, time_limit=5, seed=0)
+    again = make_solver("dqn-search", checkpoint=ckpt).solve(inst, seed=0)
     assert again.sequence == search.sequence  # deterministic given the seed
 
 
@@ -40,4 +40,4 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
     inst = random_instance(1, GeneratorConfig(n_beam_nodes=20, n_beams=5))
     with pytest.raises(CheckpointError, match="no such checkpoint"):
-        make_solver("dqn", checkpoint=tmp_path / "none.pt").solve(inst, time_limit=5, seed=0)
+        make_solver("dqn", checkpoint=tmp_path / "none.pt").solve(inst, seed=0)

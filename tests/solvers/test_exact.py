@@ -11,6 +11,7 @@ from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
+from ckboo.stop import Stop
 
 TOL = 1e-4  # coefficients are floored at 1e-6 per unit: <= ~30 terms here
 
@@ -82,7 +83,7 @@ def test_optimal_equals_enumeration(case, formulation):
     inst = _case(*case)
     opt = brute_force(inst)
     s = make_solver("cpsat", formulation=formulation, hint=formulation == "lazy").solve(
-        inst, time_limit=60, seed=0)
+        inst, Stop(time_limit_s=60), 0)
     assert s.status == "optimal"
     assert s.objective == pytest.approx(opt, abs=TOL)
     assert evaluate(inst, s.sequence).feasible
@@ -97,8 +98,7 @@ def test_k0_all_beams_is_the_tsp_optimum():
     inst = inst.with_changes(dose=zero)
     tsp = held_karp(inst)
     for formulation in ("circuit", "lazy"):
-        s = make_solver("cpsat", formulation=formulation, hint=False).solve(inst, time_limit=60,
-                                                                             seed=0)
+        s = make_solver("cpsat", formulation=formulation, hint=False).solve(inst, Stop(time_limit_s=60), 0)
         assert s.status == "optimal" and s.objective == pytest.approx(tsp, abs=TOL)
 
 
@@ -109,7 +109,7 @@ def test_infeasible_is_reported():
     for formulation in ("circuit", "lazy"):
         for hint in (True, False):
             s = make_solver("cpsat", formulation=formulation, hint=hint).solve(
-                inst, time_limit=10, seed=0)
+                inst, Stop(time_limit_s=10), 0)
             assert s.status == "infeasible" and s.sequence is None
 
 
@@ -117,7 +117,7 @@ def test_time_limit_honored_and_bound_below_objective():
     inst = random_instance(10)  # 100 nodes, N = 25: far from provable in 3 s
     for formulation in ("circuit", "lazy"):
         t0 = time.perf_counter()
-        s = make_solver("cpsat", formulation=formulation).solve(inst, time_limit=3.0, seed=0)
+        s = make_solver("cpsat", formulation=formulation).solve(inst, Stop(time_limit_s=3.0), 0)
         wall = time.perf_counter() - t0
         assert wall <= 3.3, f"{formulation} took {wall:.2f} s for a 3 s limit"
         assert s.status == "feasible" and evaluate(inst, s.sequence).feasible

@@ -5,6 +5,7 @@ import solvers  # noqa: F401
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
+from ckboo.stop import Stop
 from solvers.ils import TourState, cheapest_insertion, polish
 from tests.solvers.test_baselines import _with_forbidden
 
@@ -17,7 +18,7 @@ def test_incremental_costs_match_the_evaluator(ret, frac):
         inst = _with_forbidden(inst, frac, seed=2)
     start = cheapest_insertion(inst)
     if start is None:
-        start = list(make_solver("heuristic").solve(inst, time_limit=5, seed=0).sequence)
+        start = list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence)
     st = TourState(inst, start)
     rng = np.random.default_rng(0)
     applied = {"exchange": 0, "relocate": 0, "2opt": 0, "oropt": 0}
@@ -40,33 +41,33 @@ def test_never_worse_than_greedy_start_feasible_and_deterministic():
     for seed in range(4):
         inst = random_instance(30 + seed, GeneratorConfig(n_beam_nodes=50, n_beams=12))
         start = cheapest_insertion(inst)
-        a = make_solver("ils", max_stall=50).solve(inst, time_limit=30, seed=seed)
-        b = make_solver("ils", max_stall=50).solve(inst, time_limit=30, seed=seed)
+        a = make_solver("ils").solve(inst, Stop(max_stall=50, time_limit_s=30), seed)
+        b = make_solver("ils").solve(inst, Stop(max_stall=50, time_limit_s=30), seed)
         assert a.status == "feasible" and a.extras["stopped_by"] == "stall"
         assert a.objective <= evaluate(inst, start).total + 1e-12
         assert a.sequence == b.sequence
 
 
 def test_polish_any_solution_improves_random(small_random):
-    rnd = make_solver("random").solve(small_random, time_limit=5, seed=0)
-    seq, stats = polish(small_random, rnd.sequence, kicks=False)
+    rnd = make_solver("random").solve(small_random, Stop(time_limit_s=5), 0)
+    seq, stats = polish(small_random, rnd.sequence, Stop().start(), kicks=False)
     assert evaluate(small_random, seq).total < rnd.objective
     assert stats["start_objective"] == pytest.approx(rnd.objective)
 
 
 def test_ils_beats_heuristic_on_average():
     insts = [random_instance(50 + i, GeneratorConfig(n_beam_nodes=60, n_beams=15)) for i in range(3)]
-    h = np.mean([make_solver("heuristic").solve(i, time_limit=5, seed=0).objective for i in insts])
-    s = np.mean([make_solver("ils", max_stall=30).solve(i, time_limit=5, seed=0).objective
+    h = np.mean([make_solver("heuristic").solve(i, Stop(time_limit_s=5), 0).objective for i in insts])
+    s = np.mean([make_solver("ils").solve(i, Stop(max_stall=30, time_limit_s=5), 0).objective
                  for i in insts])
     assert s < h
 
 
 def test_ils_with_forbidden_edges_and_infeasible(tiny_data):
     inst = _with_forbidden(random_instance(77, GeneratorConfig(n_beam_nodes=30, n_beams=8)), 0.5, 3)
-    s = make_solver("ils", max_stall=20).solve(inst, time_limit=5, seed=0)
+    s = make_solver("ils").solve(inst, Stop(max_stall=20, time_limit_s=5), 0)
     assert s.status == "feasible" and evaluate(inst, s.sequence).feasible
     from ckboo.instance import Instance
     tiny_data["forbidden"] = [[1, 2], [1, 3], [2, 3]]
-    s = make_solver("ils").solve(Instance.from_dict(tiny_data), time_limit=5, seed=0)
+    s = make_solver("ils").solve(Instance.from_dict(tiny_data), seed=0)
     assert s.status == "infeasible"

@@ -1,0 +1,139 @@
+"""One unit of work of a sweep: an instance, a solver with parameters, a stop and a seed.
+
+A :class:`Job` carries its :class:`Instance` itself (not a path), so a worker on another
+machine needs no shared file system. Its :attr:`Job.key` names the result in the job store: a
+hash of the instance's content, the solver, its resolved parameters and fingerprint (e.g. the
+checkpoint's hash), the stop, the seed and the code version (a hash of the package's sources).
+Change any of them and the job is computed again; change none and it is read back.
+
+:func:`execute` is what a worker runs, in this process, a local worker process or a Dask
+worker alike; it returns a :class:`JobOutcome` and never raises for a solver's failure.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from ckboo.instance import Instance
+from ckboo.solution import Solution, make_solution
+from ckboo.stop import Stop
+from ckboo.threads import set_job_threads
+
+PACKAGE_DIRS = ("ckboo", "solvers")
+REPO = Path(__file__).resolve().parent.parent
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """sha256 over the Python sources of the package (sorted paths and contents), so results
+    of edited code are never mistaken for the current code's."""
+    h = hashlib.sha256()
+    for d in PACKAGE_DIRS:
+        for f in sorted((REPO / d).rglob("*.py")):
+            h.update(str(f.relative_to(REPO)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class Job:
+    instance: Instance
+    instance_file: str
+    solver: str
+    stop: Stop
+    seed: int
+    params: Mapping[str, Any] = field(default_factory=dict)
+    label: str = ""  # the method name in the tables (default: the solver's name)
+    fingerprint: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def method(self) -> str:
+        return self.label or self.solver
+
+    def key_fields(self) -> dict[str, Any]:
+        from ckboo.registry import resolved_parameters
+
+        return {"instance": self.instance.content_hash, "solver": self.solver,
+                "params": {k: _jsonable(v) for k, v in resolved_parameters(self.solver,
+                                                                          dict(self.params)).items()},
+                "fingerprint": dict(self.fingerprint), "stop": self.stop.as_dict(),
+                "seed": self.seed, "code": code_version()}
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps(self.key_fields(), sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+    def overrun_limit_s(self, fallback_s: float) -> float:
+        """Wall seconds after which the runner gives up on this job: 2x its wall limit (or
+        ``fallback_s`` for a work budget without one) + 30 s."""
+        limit = self.stop.time_limit_s if self.stop.time_limit_s is not None else fallback_s
+        return 2.0 * limit + 30.0
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return v
+
+
+@dataclass(frozen=True)
+class JobOutcome:
+    """A finished job: the solution (None when it failed), the solve's wall time, the error."""
+
+    solution: Solution | None
+    exec_time_s: float
+    error: str = ""
+    optimizes: bool = True
+
+    @property
+    def failed(self) -> bool:
+        return self.solution is None
+
+
+def execute(job: Job, threads: int | None = None) -> JobOutcome:
+    """Run one job (the worker side). Constructing the solver (loading a checkpoint) is not
+    timed; the solve is."""
+    import solvers  # noqa: F401  (registers every solver in a fresh worker process)
+    from ckboo.registry import make_solver, solver_class
+
+    set_job_threads(threads)
+    try:
+        optimizes = solver_class(job.solver).optimizes
+        solver = make_solver(job.solver, **dict(job.params))
+        t0 = time.perf_counter()
+        sol = solver.solve(job.instance, job.stop, job.seed)
+        elapsed = time.perf_counter() - t0
+    except Exception as exc:  # a broken solver is a failed row, not a crash of the sweep
+        return JobOutcome(None, math.nan, f"{type(exc).__name__}: {exc}")
+    return JobOutcome(sol, elapsed, optimizes=optimizes)
+
+
+# ----- the stored form of an outcome -------------------------------------------------------
+def outcome_to_record(job: Job, out: JobOutcome) -> dict[str, Any]:
+    sol = out.solution
+    assert sol is not None, "failed jobs are not stored"
+    return {"format": "ckboo-job/1", "key": job.key, "key_fields": job.key_fields(),
+            "instance": job.instance.name, "instance_file": job.instance_file,
+            "method": job.method, "sequence": None if sol.sequence is None else list(sol.sequence),
+            "status": sol.status, "wall_time_s": sol.wall_time_s, "exec_time_s": out.exec_time_s,
+            "extras": json.loads(json.dumps(dict(sol.extras), default=str)),
+            "optimizes": out.optimizes, "full_length": sol.status != "reference"}
+
+
+def record_to_outcome(job: Job, rec: Mapping[str, Any]) -> JobOutcome:
+    """Rebuild the outcome with the one evaluator (the stored record holds no objective)."""
+    sol = make_solution(job.instance, job.solver, rec["sequence"], status=rec["status"],
+                        wall_time_s=rec["wall_time_s"], seed=job.seed, extras=rec["extras"],
+                        full_length=rec.get("full_length", True))
+    return JobOutcome(sol, float(rec["exec_time_s"]), optimizes=bool(rec["optimizes"]))
