@@ -22,12 +22,13 @@ import threading
 import time
 from pathlib import Path
 
-from ckboo import harness, report
+from ckboo import harness
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import DEFAULT_SAFETY_CAP_S, make_executor
 from ckboo.jobstore import JobStore, OutputDirError, RunLock, prepare_out_dir
 from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names, solvers_with_role
+from ckboo.report import report
 from ckboo.stop import Stop
 
 PAPER_EXACT_TIME_LIMIT = 3600.0
@@ -212,7 +213,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
     t2 = pq.table2 if pq is not None else None
     checks = pq.checks if pq is not None else None
     if t2 is not None and checks is not None and len(t2):
-        from ckboo.plan_quality import format_table2
+        from ckboo.planning.plan_quality import format_table2
 
         written.append(harness.write_csv(t2, out / "table2.csv"))
         written.append(harness.write_csv(checks, out / "clinical_check.csv"))

@@ -8,7 +8,7 @@ Two coordinate modes:
   around the isocenter that a CyberKnife can reach (elevation >= 5 degrees: nothing from the
   couch side), home a perch 1200 mm out, above the patient's feet.
 - ``lattice``: the same cap and home, but the nodes on a Fibonacci lattice with a random
-  azimuthal phase, the regular layout of the phantom patients' node sets (``ckboo.nodes``);
+  azimuthal phase, the regular layout of the phantom patients' node sets (``ckboo.planning.nodes``);
   the DQN trains on a mix of both (:func:`training_instance`).
 
 Per-beam structure doses come from a :class:`DoseSource` and are then augmented as in the
@@ -39,8 +39,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ckboo.instance import FORMAT, Instance, load_instance, save_instance
-from ckboo.nodes import cap_directions
 from ckboo.paths import PATIENTS_DIR
+from ckboo.planning.nodes import cap_directions
 
 DEFAULT_K = 0.002
 CV2 = 0.25
@@ -123,7 +123,7 @@ class PatientFeatureSource:
         files = sorted(Path(patients_dir).glob("*.json"))
         if not files:
             raise FileNotFoundError(f"no patient instance files in {patients_dir}; build them with "
-                                    "'python -m ckboo.patients --write'")
+                                    "'python -m ckboo.planning.patients --write'")
         insts = [load_instance(f) for f in files]
         names = list(insts[0].structures)
         for inst in insts[1:]:

@@ -303,7 +303,8 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
                  progress: bool = True) -> PlanQuality:
     """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
     MU of each plan (for the treatment time), one error per failed patient, the figures."""
-    from ckboo import plan_quality as pq
+    from ckboo.planning import plan_quality as pq
+    from ckboo.report.plan_figures import plot_dose_wash, plot_dvh
 
     t2, checks, errors, figures = [], [], [], []
     mu: dict[tuple[str, str], float] = {}
@@ -326,10 +327,10 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
             mu[it.name, method] = plan.total_mu
         t2 += pq.table2_rows(pp)
         checks += pq.check_rows(pp)
-        figures.append(pq.plot_dvh(pp, Path(out_dir)))
+        figures.append(plot_dvh(pp, Path(out_dir)))
         best = _dose_wash_method(list(pp.plans))
-        if best is not None and "clinical" in pp.plans:
-            figures.append(pq.plot_dose_wash(pp, best, Path(out_dir)))
+        if best is not None and pp.full_plan() is not None:
+            figures.append(plot_dose_wash(pp, best, Path(out_dir)))
     return PlanQuality(pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
                        pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), mu, errors, figures)
 

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ckboo import paper
+from ckboo.report import paper
 
-# Paper Table 1 as published (ckboo.paper): (patient, method, nodes visited, arm distance mm,
+# Paper Table 1 as published (ckboo.report.paper): (patient, method, nodes visited, arm distance mm,
 # minutes). Nodes: 25 beams for every optimizer; the clinical path visits all nodes (100, 91,
 # 104; the paper's section 4.1 gives 91 for patient 2).
 PAPER_TABLE1: tuple[tuple[str, str, int, float, float], ...] = tuple(

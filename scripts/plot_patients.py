@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ckboo.paths import RESULTS_DIR  # noqa: E402
-from ckboo.patients import PATIENTS, load_patient  # noqa: E402
+from ckboo.planning.patients import PATIENTS, load_patient  # noqa: E402
 
 COLORS = {"Target": "red", "Right Lung": "tab:cyan", "Left Lung": "tab:blue", "Ribs": "goldenrod",
           "Heart": "tab:pink", "Esophagus": "tab:orange", "Spinal Cord": "yellow",

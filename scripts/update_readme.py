@@ -16,7 +16,7 @@ import pandas as pd
 
 from ckboo.atomic import write_text_atomic
 from ckboo.paths import REPO_ROOT
-from ckboo.report import fmt_number, limits_text
+from ckboo.report.report import budgets_text, fmt_number
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
@@ -51,10 +51,10 @@ def main() -> None:
     a = p.parse_args()
     df = pd.read_csv(a.results / "table1.csv")
     info = json.loads((a.results / "run.json").read_text())
-    lim = limits_text(info["time_limits_s"])
+    lim = budgets_text(info.get("budgets", {}))
     body = (f"Produced by `{info['command']}` in {info['wall_s']['total']:.0f} s on "
             f"{info['cpu']['model']} ({info['cpu']['logical_cores']} cores), commit "
-            f"`{(info['git']['commit'] or '?')[:12]}`; time limits: {lim}.\n\n{table_markdown(df)}")
+            f"`{(info['git']['commit'] or '?')[:12]}`; {lim}.\n\n{table_markdown(df)}")
     text = a.readme.read_text(encoding="utf-8")
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{a.readme}: markers {BEGIN} / {END} not found")

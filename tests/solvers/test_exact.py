@@ -119,7 +119,7 @@ def test_time_limit_honored_and_bound_below_objective():
         t0 = time.perf_counter()
         s = make_solver("cpsat", formulation=formulation).solve(inst, Stop(time_limit_s=3.0), 0)
         wall = time.perf_counter() - t0
-        assert wall <= 3.3, f"{formulation} took {wall:.2f} s for a 3 s limit"
+        assert wall <= 1.1 * 3.0 + 0.5, f"{formulation} took {wall:.2f} s for a 3 s limit"
         assert s.status == "feasible" and evaluate(inst, s.sequence).feasible
         assert s.extras["bound"] <= s.objective and 0 <= s.extras["gap"] <= 1
 

@@ -31,9 +31,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import minimize
 
-from ckboo.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
-from ckboo.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
-from ckboo.patients import OARS, PatientData
+from ckboo.planning.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
+from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
+from ckboo.planning.patients import OARS, PatientData
 
 N_FRACTIONS = 5  # assumed fractionation of the paper's 60 Gy / 50 Gy lung plans
 

@@ -1,8 +1,8 @@
 """Train the DQN agent (paper Algorithm 1, sections 4.2-4.3), from demonstrations (DQfD).
 One file, every hyperparameter below.
 
-    python -m ckboo.rl.train_dqn --minutes 30 --seed 0 --out runs/dqn
-    python -m ckboo.rl.train_dqn --minutes 10 --resume runs/dqn/last.pt --out runs/dqn
+    python -m ckboo.training.train_dqn --minutes 30 --seed 0 --out runs/dqn
+    python -m ckboo.training.train_dqn --minutes 10 --resume runs/dqn/last.pt --out runs/dqn
 
 1. Demonstrations: ``n_demos`` fresh random instances solved by the ILS expert (stall-limited,
    so deterministic), stored as n-step transitions (Hester et al. 2018, DQfD).
@@ -40,16 +40,16 @@ from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers the baselines)
 from ckboo.atomic import write_text_atomic
-from ckboo.figures import plot_training
 from ckboo.generator import instance_set, random_instance, training_instance
 from ckboo.harness import SolverSpec, solve_all
+from ckboo.report.figures import plot_training
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
-from ckboo.rl.demonstrations import make_demonstrations, margin_loss
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
 from ckboo.stop import Stop
+from ckboo.training.demonstrations import make_demonstrations, margin_loss
 
 
 @dataclass

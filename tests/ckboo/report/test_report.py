@@ -6,9 +6,9 @@ import math
 import pandas as pd
 import pytest
 
-from ckboo import paper, report
 from ckboo.cli import main
 from ckboo.paths import PATIENTS_DIR
+from ckboo.report import paper, report
 from tests.conftest import assert_table1_recomputable
 
 

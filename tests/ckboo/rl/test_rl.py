@@ -127,7 +127,7 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
 
 
 def test_tiny_training_run_learns_and_checkpoints(tmp_path):
-    from ckboo.rl.train_dqn import Args, train
+    from ckboo.training.train_dqn import Args, train
 
     s = train(Args(minutes=0.25, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
                    updates_per_round=10, eval_every_s=5.0, val_size=5, buffer=2000,
@@ -168,7 +168,7 @@ def test_td_updates_decrease_the_loss_on_a_fixed_batch():
 
 
 def test_margin_loss_is_zero_only_when_the_expert_leads_by_the_margin():
-    from ckboo.rl.demonstrations import margin_loss
+    from ckboo.training.demonstrations import margin_loss
 
     q = torch.tensor([[1.0, 0.5, float("-inf")], [1.0, 0.995, 0.0]])
     loss = margin_loss(q, torch.tensor([0, 0]), margin=0.01)
@@ -179,7 +179,7 @@ def test_margin_loss_is_zero_only_when_the_expert_leads_by_the_margin():
 
 def test_demonstrations_are_deterministic_and_evaluated():
     from ckboo.objective import evaluate
-    from ckboo.rl.demonstrations import make_demonstrations
+    from ckboo.training.demonstrations import make_demonstrations
 
     cfg_seeds = [5, 6, 7]
     a = make_demonstrations(cfg_seeds, max_stall=3, workers=1, progress=False)
@@ -193,7 +193,7 @@ def test_demonstrations_are_deterministic_and_evaluated():
 
 
 def test_margin_loss_training_imitates_the_expert():
-    from ckboo.rl.demonstrations import margin_loss
+    from ckboo.training.demonstrations import margin_loss
     from solvers.ils import ils_sequence
 
     torch.manual_seed(0)

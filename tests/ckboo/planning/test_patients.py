@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from ckboo.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
 from ckboo.instance import load_instance
-from ckboo.nodes import cyberknife_nodes
 from ckboo.paths import PATIENTS_DIR
-from ckboo.patients import (
+from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
+from ckboo.planning.nodes import cyberknife_nodes
+from ckboo.planning.patients import (
     BEAMLET_MM,
     MLC_FIELD_MM,
     OARS,
@@ -16,7 +16,7 @@ from ckboo.patients import (
     patient_instance,
     shape_field,
 )
-from ckboo.phantom import build_phantom
+from ckboo.planning.phantom import build_phantom
 
 EXPECTED_NODES = {"patient1": 100, "patient2": 91, "patient3": 104}
 EXPECTED_RX = {"patient1": 60.0, "patient2": 60.0, "patient3": 50.0}

@@ -4,7 +4,7 @@ the derived comparisons, figures, one generated paragraph per patient) and ``res
 
 Every number in the report is read from the harness's tables (``table1.csv``, ``table2.csv``,
 ``clinical_check.csv``), which are themselves recomputable from the exported sequences; the
-paper's values come from :mod:`ckboo.paper` and are labelled with the table they are copied from.
+paper's values come from :mod:`ckboo.report.paper` and are labelled with the table they are copied from.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from typing import Any
 
 import pandas as pd
 
-from ckboo import paper
 from ckboo.paths import REPO_ROOT
+from ckboo.report import paper
 
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
             "matplotlib", "tqdm")
@@ -357,7 +357,7 @@ def best_known_validation(path: Path | None = None) -> float | None:
 def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:
     import json
 
-    from ckboo.figures import plot_training
+    from ckboo.report.figures import plot_training
 
     log_p, sum_p = checkpoint_dir / "train_log.csv", checkpoint_dir / "summary.json"
     if not (log_p.is_file() and sum_p.is_file()):
@@ -382,7 +382,7 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
                  ) -> dict[str, list[Path]]:
     """The report's figures by kind: the plan-quality ones already drawn, plus the training
     curve (when ``dqn`` ran) and one trajectory figure per instance with dqn and clinical paths."""
-    from ckboo.figures import plot_trajectories
+    from ckboo.report.figures import plot_trajectories
 
     figs: dict[str, list[Path]] = {k: [] for k in FIGURE_TITLES}
     figs["dvh"] = [p for p in plan_figures if p.name.startswith("dvh_")]

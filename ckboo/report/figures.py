@@ -1,6 +1,6 @@
 """Figures of the report that are not plan-quality plots: the training curve (paper Figure 4)
 and the robot trajectories on the node sphere (paper Figure 5). One color per method across
-every figure of the suite (:data:`METHOD_COLORS`)."""
+every figure of the suite (each solver's ``color``)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,7 @@ import numpy as np  # noqa: E402
 from ckboo.atomic import write_bytes_atomic  # noqa: E402
 from ckboo.instance import Instance  # noqa: E402
 
-METHOD_COLORS = {"clinical": "black", "cpsat": "tab:purple", "ils": "tab:green",
-                 "heuristic": "tab:orange", "random": "tab:gray", "dqn": "tab:blue",
-                 "dqn-search": "tab:cyan", "heuristic-ls": "tab:brown"}
+UNKNOWN_COLOR = "tab:olive"
 
 
 def save_figure(fig: plt.Figure, path: Path, dpi: int = 100) -> Path:
@@ -32,7 +30,14 @@ def save_figure(fig: plt.Figure, path: Path, dpi: int = 100) -> Path:
 
 
 def method_color(method: str) -> str:
-    return METHOD_COLORS.get(method, "tab:olive")
+    """The solver's own color (its ``color`` metadata); olive for a name no solver has."""
+    import solvers  # noqa: F401
+    from ckboo.registry import UnknownSolverError, solver_class
+
+    try:
+        return solver_class(method).color
+    except UnknownSolverError:
+        return UNKNOWN_COLOR
 
 
 def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float], path: Path,
@@ -88,7 +93,7 @@ def plot_trajectories(instance: Instance, sequences: Mapping[str, Sequence[int]]
     for method, seq in sequences.items():
         path_nodes = [instance.home, *seq] + ([instance.home] if instance.return_home else [])
         p = xyz[path_nodes]
-        clinical = method == "clinical"
+        clinical = len(seq) == instance.n_nodes - 1  # the full (reference) path, drawn light
         ax.plot(*p.T, "-o", ms=2 if clinical else 3.5, lw=0.8 if clinical else 2.2,
                 color=method_color(method), alpha=0.35 if clinical else 0.95,
                 label=f"{method} ({len(seq)} beams)")

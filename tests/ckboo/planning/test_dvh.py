@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from ckboo.clinical_check import LUNG_SBRT_5FX, check_plan
-from ckboo.dvh import conformity, dose_at_volume, dvh_curve, oar_metrics, target_metrics
+from ckboo.planning.clinical_check import LUNG_SBRT_5FX, check_plan
+from ckboo.planning.dvh import conformity, dose_at_volume, dvh_curve, oar_metrics, target_metrics
 
 
 def test_dose_at_volume_on_a_known_distribution():

@@ -8,7 +8,7 @@
 
 Regenerate the instance files (bit-identical; the dose matrices go to ``.cache/dose``)::
 
-    python -m ckboo.patients --write
+    python -m ckboo.planning.patients --write
 """
 
 from __future__ import annotations
@@ -25,7 +25,10 @@ from scipy.ndimage import binary_dilation
 from tqdm import tqdm
 
 from ckboo.atomic import write_atomic
-from ckboo.dose_engine import (
+from ckboo.generator import DEFAULT_K
+from ckboo.instance import FORMAT, Instance, save_instance
+from ckboo.paths import PATIENTS_DIR, REPO_ROOT
+from ckboo.planning.dose_engine import (
     BeamGeometry,
     BeamModel,
     DensityGrid,
@@ -34,11 +37,8 @@ from ckboo.dose_engine import (
     project,
     smoothed_density,
 )
-from ckboo.generator import DEFAULT_K
-from ckboo.instance import FORMAT, Instance, save_instance
-from ckboo.nodes import NodeSet, cyberknife_nodes
-from ckboo.paths import PATIENTS_DIR, REPO_ROOT
-from ckboo.phantom import Phantom, PhantomSpec, build_phantom
+from ckboo.planning.nodes import NodeSet, cyberknife_nodes
+from ckboo.planning.phantom import Phantom, PhantomSpec, build_phantom
 
 CACHE_DIR = REPO_ROOT / ".cache" / "dose"
 ENGINE_VERSION = "pb-1"

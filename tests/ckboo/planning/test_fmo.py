@@ -3,10 +3,17 @@ import pytest
 import scipy.sparse as sp
 from scipy.optimize import nnls
 
-from ckboo.dvh import dose_at_volume
-from ckboo.fmo import FluenceOptimizer, Penalty, Protocol, default_protocol, mu_per_beam, solve_penalized
-from ckboo.patients import PatientCase, load_patient
-from ckboo.phantom import PhantomSpec
+from ckboo.planning.dvh import dose_at_volume
+from ckboo.planning.fmo import (
+    FluenceOptimizer,
+    Penalty,
+    Protocol,
+    default_protocol,
+    mu_per_beam,
+    solve_penalized,
+)
+from ckboo.planning.patients import PatientCase, load_patient
+from ckboo.planning.phantom import PhantomSpec
 
 
 def _tiny_system():

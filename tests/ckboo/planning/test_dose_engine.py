@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ckboo.dose_engine import BeamGeometry, BeamModel, DensityGrid, DoseMatrix, beam_dose
+from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, DoseMatrix, beam_dose
 
 SPACING = 3.0
 

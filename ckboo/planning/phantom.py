@@ -3,7 +3,7 @@
 A phantom is a handful of analytic shapes in patient axes (x: patient's left, y: superior,
 z: anterior; mm, origin at the middle of the body) voxelized on a regular grid. Every size,
 position and density of a patient is a field of :class:`PhantomSpec`, so a new patient is a few
-lines in :mod:`ckboo.patients`.
+lines in :mod:`ckboo.planning.patients`.
 
 Densities (g/cc, relative to water) follow ICRU 44 / ICRP 89 tissue values rounded: soft tissue
 1.0, inflated lung 0.25, cortical/vertebral bone 1.6, tracheal air 0.0012.
