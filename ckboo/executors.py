@@ -32,6 +32,7 @@ from ckboo.threads import cores, threads_per_job
 
 Done = Callable[[Job, JobOutcome], None]
 DEFAULT_SAFETY_CAP_S = 600.0  # a work budget's wall cap, for the overrun watchdog
+OVERRUN_GRACE_S = 30.0  # a job is given up after 2 x its wall limit + this
 
 
 class SerialExecutor:
@@ -84,10 +85,12 @@ class ProcessExecutor:
     name = "processes"
 
     def __init__(self, workers: int, threads: int | None = None,
-                 safety_cap_s: float = DEFAULT_SAFETY_CAP_S, poll_s: float = 0.2):
+                 safety_cap_s: float = DEFAULT_SAFETY_CAP_S, poll_s: float = 0.2,
+                 grace_s: float = OVERRUN_GRACE_S):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
+        self.grace_s = grace_s
         self.threads = threads or threads_per_job(workers)
         self.safety_cap_s = safety_cap_s
         self.poll_s = poll_s
@@ -119,11 +122,11 @@ class ProcessExecutor:
                             w.job = None
                         done(job, outcome)
                         continue
-                    limit = job.overrun_limit_s(self.safety_cap_s)
+                    limit = job.overrun_limit_s(self.safety_cap_s, self.grace_s)
                     elapsed = time.perf_counter() - w.started
                     if elapsed > limit or not w.proc.is_alive():
                         why = (f"timeout: no result after {elapsed:.0f} s (limit {limit:.0f} s = "
-                               "2 x the budget + 30 s)" if w.proc.is_alive()
+                               f"2 x the budget + {self.grace_s:g} s)" if w.proc.is_alive()
                                else f"worker died (exit code {w.proc.exitcode})")
                         pool[k] = self._replace(ctx, w)
                         done(job, JobOutcome(None, float("nan"), why))
@@ -164,8 +167,11 @@ class DaskExecutor:
                     fut = self.client.submit(execute, job, self.threads, pure=False,
                                              key=f"ckboo-{job.key}-{time.monotonic_ns()}")
                     running[fut] = (job, time.perf_counter())
-                finished = dask_wait(list(running), timeout=1.0, return_when="FIRST_COMPLETED").done \
-                    if running else set()
+                try:
+                    finished = dask_wait(list(running), timeout=1.0,
+                                         return_when="FIRST_COMPLETED").done
+                except TimeoutError:  # nothing finished within the poll interval
+                    finished = set()
                 for fut in finished:
                     job, _ = running.pop(fut)
                     try:
@@ -175,7 +181,7 @@ class DaskExecutor:
                     done(job, outcome)
                 now = time.perf_counter()
                 for fut, (job, t0) in list(running.items()):
-                    limit = job.overrun_limit_s(self.safety_cap_s)
+                    limit = job.overrun_limit_s(self.safety_cap_s, OVERRUN_GRACE_S)
                     if now - t0 > limit:
                         running.pop(fut)
                         fut.cancel()

@@ -368,14 +368,15 @@ def _cell(v: Any, fmt: str) -> str:
 def format_table1(df: pd.DataFrame, *, max_instances: int = 12) -> str:
     """The paper's layout: per instance, Method | Obj. | Execution time | Arm distance | Time."""
     lines: list[str] = []
-    head = f"{'Method':<12} {'Obj.':>9} {'Exec. time (s)':>15} {'Arm distance (mm)':>18} " \
+    w = max([12, *(len(str(m)) for m in df["method"])])
+    head = f"{'Method':<{w}} {'Obj.':>9} {'Exec. time (s)':>15} {'Arm distance (mm)':>18} " \
            f"{'Time (min)':>11}  Status"
     names = list(dict.fromkeys(df["instance"]))
     for name in names[:max_instances]:
         lines += [f"\n{name}", head, "-" * len(head)]
         for _, r in df[df["instance"] == name].iterrows():
             status = r["status"] if not r["error"] else f"{r['status']}: {r['error']}"
-            lines.append(f"{r['method']:<12} {_cell(r['objective'], '9.3f')} "
+            lines.append(f"{r['method']:<{w}} {_cell(r['objective'], '9.3f')} "
                          f"{_cell(r['exec_time_s'], '15.3f')} "
                          f"{_cell(r['arm_distance_mm'], '18,.0f')} "
                          f"{_cell(r['treatment_time_min'], '11.1f')}  {status}")
@@ -389,7 +390,7 @@ def format_table1(df: pd.DataFrame, *, max_instances: int = 12) -> str:
             ok = sub["sequence"] != ""
             mean = sub[ok][["objective", "exec_time_s", "arm_distance_mm",
                             "treatment_time_min"]].mean()
-            lines.append(f"{m:<12} {_cell(mean['objective'], '9.3f')} "
+            lines.append(f"{m:<{w}} {_cell(mean['objective'], '9.3f')} "
                          f"{_cell(mean['exec_time_s'], '15.3f')} "
                          f"{_cell(mean['arm_distance_mm'], '18,.0f')} "
                          f"{_cell(mean['treatment_time_min'], '11.1f')}  "

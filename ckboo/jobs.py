@@ -72,11 +72,11 @@ class Job:
         blob = json.dumps(self.key_fields(), sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:32]
 
-    def overrun_limit_s(self, fallback_s: float) -> float:
+    def overrun_limit_s(self, fallback_s: float, grace_s: float = 30.0) -> float:
         """Wall seconds after which the runner gives up on this job: 2x its wall limit (or
-        ``fallback_s`` for a work budget without one) + 30 s."""
+        ``fallback_s`` for a budget without one) + ``grace_s``."""
         limit = self.stop.time_limit_s if self.stop.time_limit_s is not None else fallback_s
-        return 2.0 * limit + 30.0
+        return 2.0 * limit + grace_s
 
 
 def _jsonable(v: Any) -> Any:

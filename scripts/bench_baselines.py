@@ -7,14 +7,11 @@
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
-from tqdm import tqdm
 
-import solvers  # noqa: F401
 from ckboo.generator import instance_set
-from ckboo.registry import make_solver
+from ckboo.harness import SolverSpec, solve_all
 
 
 def main() -> None:
@@ -25,18 +22,18 @@ def main() -> None:
     insts = list(instance_set("validation", size=a.size))
     if a.tune_heuristic:
         print(f"{'n_nearest':>9} {'mean objective':>15}")
-        for n in (1, 3, 5, 10, 20, 100):
-            objs = [make_solver("heuristic", n_nearest=n).solve(i, time_limit=10, seed=0).objective
-                    for i in insts]
-            print(f"{n:>9} {np.mean(objs):15.4f}")
+        specs = [SolverSpec("heuristic", params={"n_nearest": n}, label=str(n))
+                 for n in (1, 3, 5, 10, 20, 100)]
+        res = solve_all(insts, specs, progress=True)
+        for sp in specs:
+            print(f"{sp.label:>9} {np.mean([s.objective for s in res.solutions(sp.label)]):15.4f}")
         return
     print(f"{'solver':<10} {'mean obj':>9} {'mean s/inst':>12} {'max s/inst':>11}")
+    res = solve_all(insts, [SolverSpec("random"), SolverSpec("heuristic")], progress=True)
     for name in ("random", "heuristic"):
-        objs, times = [], []
-        for inst in tqdm(insts, desc=name, leave=False):
-            t0 = time.perf_counter()
-            objs.append(make_solver(name).solve(inst, time_limit=10, seed=0).objective)
-            times.append(time.perf_counter() - t0)
+        pairs = [(j, o) for j, o in res.pairs() if j.method == name]
+        objs = [o.solution.objective for _, o in pairs]
+        times = [o.exec_time_s for _, o in pairs]
         print(f"{name:<10} {np.mean(objs):9.4f} {np.mean(times):12.5f} {np.max(times):11.5f}")
 
 

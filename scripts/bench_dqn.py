@@ -3,9 +3,9 @@
     python scripts/bench_dqn.py [--size 100] [--checkpoint solvers/checkpoints/dqn.pt]
 
 Prints, per instance set, the mean objective of dqn, dqn-search, heuristic, heuristic-ls, random
-(best of 50) and ils (10 s, the best known here), the mean solve time, dqn-search's mean gap to
-ils, and the greedy inference time on 100-node instances; then generalization sets (50 and
-150 nodes, log-normal doses, K = 0.01). Writes results/bench/dqn.csv.
+(best of 50) and ils (its default work budget, the best known here), the mean solve time,
+dqn-search's mean gap to ils, and the greedy inference time on 100-node instances; then
+generalization sets (50 and 150 nodes, log-normal doses, K = 0.01). Writes results/bench/dqn.csv.
 """
 
 from __future__ import annotations
@@ -14,9 +14,7 @@ import argparse
 import time
 
 import numpy as np
-from tqdm import tqdm
 
-import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
 from ckboo.generator import (
     GeneratorConfig,
@@ -25,9 +23,9 @@ from ckboo.generator import (
     instance_set,
     random_instance,
 )
+from ckboo.harness import SolverSpec, solve_all
 from ckboo.instance import load_instance
 from ckboo.paths import PATIENTS_DIR, RESULTS_DIR
-from ckboo.registry import make_solver
 from solvers.dqn import DEFAULT_CHECKPOINT
 
 METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "random", "ils")
@@ -37,16 +35,15 @@ ROWS: list[dict] = []
 
 
 def run_set(name: str, insts, ckpt: str, methods=METHODS) -> dict[str, tuple[float, float]]:
+    """Every method at its default (work) budget on ``insts``, through the one runner."""
     out = {}
     objs = {}
+    specs = [SolverSpec(m, params={"checkpoint": ckpt} if m.startswith("dqn") else {}) for m in methods]
+    res = solve_all(insts, specs, progress=True, desc=name)
     for m in methods:
-        params = {"checkpoint": ckpt} if m.startswith("dqn") else {}
-        vals, times = [], []
-        for inst in tqdm(insts, desc=f"{name}/{m}", leave=False):
-            t0 = time.perf_counter()
-            s = make_solver(m, **params).solve(inst, time_limit=10.0, seed=0)
-            times.append(time.perf_counter() - t0)
-            vals.append(s.objective)
+        pairs = [(j, o) for j, o in res.pairs() if j.method == m]
+        vals = [o.solution.objective for _, o in pairs]
+        times = [o.exec_time_s for _, o in pairs]
         objs[m] = np.array(vals)
         out[m] = (float(np.mean(vals)), float(np.mean(times)))
         ROWS.append({"set": name, "method": m, "n_instances": len(insts), "mean_objective": out[m][0],

@@ -4,20 +4,21 @@
     python scripts/bench_exact.py large --instances 2 --limits 10,60,600
     python scripts/bench_exact.py ils-vs-cpsat --instances 10 --cpsat-limit 60
 
-Rows are appended to results/bench/exact.csv as they finish (one line each, so a long run
-that is interrupted keeps what it measured).
+Rows are appended to results/bench/exact.csv, one batch (solver, limit) at a time, through the
+one runner. The long exact benchmark (CP-SAT 600 s on 10 validation instances, resumable, in
+parallel) is a sweep instead: ``python compare.py --config sweeps/exact600.toml --workers 2
+--out results/bench/exact600``.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import time
 
-import solvers  # noqa: F401
 from ckboo.generator import GeneratorConfig, instance_set, random_instance
+from ckboo.harness import SolverSpec, solve_all
 from ckboo.paths import RESULTS_DIR
-from ckboo.registry import make_solver
+from ckboo.stop import Stop
 
 OUT = RESULTS_DIR / "bench" / "exact.csv"
 FIELDS = ["experiment", "instance", "solver", "formulation", "hint", "time_limit_s", "wall_s",
@@ -35,17 +36,20 @@ def record(row: dict) -> None:
     print(" ".join(f"{k}={row[k]}" for k in FIELDS), flush=True)
 
 
-def run(exp: str, inst, solver: str, limit: float, **params) -> dict:
-    t0 = time.perf_counter()
-    s = make_solver(solver, **params).solve(inst, time_limit=limit, seed=0)
-    row = {"experiment": exp, "instance": inst.name, "solver": solver,
-           "formulation": params.get("formulation", ""), "hint": params.get("hint", ""),
-           "time_limit_s": limit, "wall_s": round(time.perf_counter() - t0, 3),
-           "status": s.status, "objective": round(s.objective, 6),
-           "bound": round(s.extras.get("bound", float("nan")), 6),
-           "gap": round(s.extras.get("gap", float("nan")), 6)}
-    record(row)
-    return row
+def run(exp: str, insts, solver: str, limit: float, **params) -> None:
+    """Every instance with one solver and wall limit, through the one runner."""
+    spec = SolverSpec(solver, params=params, stops=(Stop(time_limit_s=limit),))
+    res = solve_all(list(insts), [spec], progress=True, desc=f"{exp} {solver} {limit:g} s")
+    for job, out in res.pairs():
+        s = out.solution
+        nan = float("nan")
+        record({"experiment": exp, "instance": job.instance.name, "solver": solver,
+                "formulation": params.get("formulation", ""), "hint": params.get("hint", ""),
+                "time_limit_s": limit, "wall_s": round(out.exec_time_s, 3),
+                "status": s.status if s else f"failed: {out.error}",
+                "objective": round(s.objective, 6) if s else nan,
+                "bound": round(s.extras.get("bound", nan), 6) if s else nan,
+                "gap": round(s.extras.get("gap", nan), 6) if s else nan})
 
 
 def main() -> None:
@@ -56,23 +60,22 @@ def main() -> None:
     p.add_argument("--cpsat-limit", type=float, default=60.0)
     a = p.parse_args()
     if a.experiment == "small":
-        for seed in range(10):
-            inst = random_instance(500 + seed, GeneratorConfig(n_beam_nodes=30, n_beams=8))
-            run("small-30x8", inst, "cpsat", 60.0, formulation="circuit")
-            run("small-30x8", inst, "cpsat", 60.0, formulation="lazy")
+        insts = [random_instance(500 + seed, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+                 for seed in range(10)]
+        for form in ("circuit", "lazy"):
+            run("small-30x8", insts, "cpsat", 60.0, formulation=form)
     elif a.experiment == "large":
-        limits = [float(v) for v in a.limits.split(",")]
-        for inst in instance_set("validation", size=a.instances):
-            for limit in limits:
-                for form in ("circuit", "lazy"):
-                    for hint in (True, False):
-                        if limit > 60 and not (form == "circuit" and hint):
-                            continue  # the long runs: default variant only (time budget)
-                        run("large-100x25", inst, "cpsat", limit, formulation=form, hint=hint)
+        insts = list(instance_set("validation", size=a.instances))
+        for limit in (float(v) for v in a.limits.split(",")):
+            for form in ("circuit", "lazy"):
+                for hint in (True, False):
+                    if limit > 60 and not (form == "circuit" and hint):
+                        continue  # the long runs: default variant only (time budget)
+                    run("large-100x25", insts, "cpsat", limit, formulation=form, hint=hint)
     else:
-        for inst in instance_set("validation", size=a.instances):
-            run("ils-vs-cpsat", inst, "ils", 10.0)
-            run("ils-vs-cpsat", inst, "cpsat", a.cpsat_limit, formulation="circuit", hint=True)
+        insts = list(instance_set("validation", size=a.instances))
+        run("ils-vs-cpsat", insts, "ils", 10.0)
+        run("ils-vs-cpsat", insts, "cpsat", a.cpsat_limit, formulation="circuit", hint=True)
 
 
 if __name__ == "__main__":

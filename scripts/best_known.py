@@ -1,55 +1,67 @@
-"""Best known objective per instance of a fixed set, for the report's Figure 4 line and the
-dqn-search target ("within 1 % of the best known").
+"""Best known objective per instance of a fixed set: the reference for every "gap to the best
+known" in the suite (report, Figure 4, the DQN benchmarks).
 
-    python scripts/best_known.py --set validation [--time-limit 10]
+    python scripts/best_known.py --set validation [--workers 2] [--stall 1000]
 
-Runs ``ils`` (stall-limited iterated local search) and keeps, per instance, the best of it and
-of any CP-SAT result for the same instance in ``results/bench/exact.csv`` (the long runs of
-``scripts/bench_exact.py``). Writes ``instances/<set>/best_known.csv`` (instance, objective,
-method, sequence) atomically; the sequence, where the row comes from ILS, lets anyone recompute
-the objective with the shared evaluator.
+Runs ``ils`` with a long stall (1,000 kicks without improvement, a work budget: the same
+numbers on any machine) through the one runner, and keeps per instance the best of it and of
+every CP-SAT row with a sequence in ``results/bench/exact600/table1.csv`` (the 600 s exact
+benchmark, ``sweeps/exact600.toml``). Writes ``instances/<set>/best_known.csv`` (instance,
+objective, method, sequence, bound) atomically; every objective recomputes from its sequence
+with the shared evaluator, and ``bound`` is the best proven lower bound known (CP-SAT's).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 
 import pandas as pd
-from tqdm import tqdm
 
-import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
-from ckboo.instance import load_instance
-from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
-from ckboo.registry import make_solver
+from ckboo.executors import make_executor
+from ckboo.harness import SolverSpec, load_all, make_jobs, run
+from ckboo.jobstore import JobStore
+from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
+from ckboo.stop import Stop
+
+EXACT_TABLE = RESULTS_DIR / "bench" / "exact600" / "table1.csv"
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--set", default="validation", choices=["validation", "test"])
-    p.add_argument("--time-limit", type=float, default=10.0)
+    p.add_argument("--stall", type=int, default=1000)
+    p.add_argument("--workers", type=int, default=1)
     a = p.parse_args()
     folder = INSTANCES_DIR / a.set
+    items = load_all(sorted(folder.glob("*.json")))
+    stop = Stop(max_stall=a.stall, max_iterations=20 * a.stall)
+    jobs = make_jobs(items, [SolverSpec("ils", stops=(stop,))], [0])
+    store = JobStore(REPO_ROOT / "runs" / f"best_known_{a.set}")  # resumable; not in git
+    res = run(jobs, make_executor(a.workers), store=store, desc=f"best known ({a.set})")
     rows = []
-    for f in tqdm(sorted(folder.glob("*.json")), desc=f"best known ({a.set})"):
-        inst = load_instance(f)
-        s = make_solver("ils").solve(inst, time_limit=a.time_limit, seed=0)
-        rows.append({"instance": inst.name, "objective": s.objective, "method": f"ils {a.time_limit:g} s",
-                     "sequence": " ".join(map(str, s.sequence))})
-    df = pd.DataFrame(rows)
-    bench = RESULTS_DIR / "bench" / "exact.csv"
-    if bench.is_file():  # CP-SAT's best objective where it beat ILS (that CSV keeps no sequence)
-        ex = pd.read_csv(bench)
-        ex = ex[(ex["solver"] == "cpsat") & ex["objective"].notna()]
-        best = ex.loc[ex.groupby("instance")["objective"].idxmin()].set_index("instance")
-        for k, r in df.iterrows():
-            if r["instance"] in best.index and best.loc[r["instance"], "objective"] < r["objective"] - 1e-9:
-                b = best.loc[r["instance"]]
-                df.loc[k, ["objective", "method", "sequence"]] = [
-                    float(b["objective"]), f"cpsat {b['time_limit_s']:g} s (results/bench/exact.csv)", ""]
-                print(f"{r['instance']}: CP-SAT {b['objective']:.6f} < ILS {r['objective']:.6f}")
+    for job, out in res.pairs():
+        s = out.solution
+        rows.append({"instance": job.instance.name, "objective": s.objective,
+                     "method": f"ils ({stop.label()})", "sequence": " ".join(map(str, s.sequence)),
+                     "bound": math.nan})
+    df = pd.DataFrame(rows).set_index("instance")
+    if EXACT_TABLE.is_file():
+        ex = pd.read_csv(EXACT_TABLE, keep_default_na=False, na_values=[""])
+        ex = ex[(ex["solver"] == "cpsat") & (ex["sequence"] != "") & ex["instance"].isin(df.index)]
+        for _, r in ex.iterrows():
+            name = r["instance"]
+            if not math.isnan(r["bound"]):
+                old = df.loc[name, "bound"]
+                df.loc[name, "bound"] = r["bound"] if math.isnan(old) else max(old, r["bound"])
+            if r["objective"] < df.loc[name, "objective"] - 1e-9:
+                print(f"{name}: {r['method']} {r['objective']:.6f} < ILS {df.loc[name, 'objective']:.6f}")
+                df.loc[name, ["objective", "method", "sequence"]] = [
+                    float(r["objective"]), f"{r['method']} ({EXACT_TABLE.relative_to(REPO_ROOT)})",
+                    r["sequence"]]
     out = folder / "best_known.csv"
-    write_text_atomic(out, df.to_csv(index=False, float_format="%.17g"))
+    write_text_atomic(out, df.reset_index().to_csv(index=False, float_format="%.17g"))
     print(f"mean best known objective {df['objective'].mean():.4f} over {len(df)} instances -> {out}")
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 import solvers  # noqa: F401
 from ckboo.generator import VALIDATION_SEED, GeneratorConfig, random_instance
-from ckboo.registry import make_solver
+from ckboo.harness import SolverSpec, solve_all
 
 
 def main() -> None:
@@ -23,11 +23,11 @@ def main() -> None:
     print(f"{'K':>8} {'distance':>9} {'dose':>7} {'spread':>7} {'total':>7}   (heuristic, "
           f"{a.instances} {a.mode} instances)")
     for K in (0.001, 0.002, 0.005, 0.01, 0.02):
-        terms = []
-        for i in range(a.instances):
-            inst = random_instance(VALIDATION_SEED + i, GeneratorConfig(mode=a.mode, spread_K=K))
-            b = make_solver("heuristic").solve(inst, time_limit=10, seed=0).breakdown
-            terms.append((b.distance, b.dose, b.spread, b.total))
+        insts = [random_instance(VALIDATION_SEED + i, GeneratorConfig(mode=a.mode, spread_K=K))
+                 for i in range(a.instances)]
+        sols = solve_all(insts, [SolverSpec("heuristic")]).solutions("heuristic")
+        terms = [(s.breakdown.distance, s.breakdown.dose, s.breakdown.spread, s.breakdown.total)
+                 for s in sols]
         d, f, s, t = np.mean(terms, axis=0)
         print(f"{K:8.3f} {d:9.2f} {f:7.2f} {s:7.2f} {t:7.2f}")
 

@@ -127,3 +127,23 @@ def test_time_limit_honored_and_bound_below_objective():
 def test_solver_parameters_are_checked():
     with pytest.raises(ValueError, match="formulation"):
         make_solver("cpsat", formulation="mtz")
+
+
+def test_model_building_counts_against_the_wall_limit():
+    """400 nodes: the z variables alone are ~80,000; building used to run past any limit."""
+    inst = random_instance(3, GeneratorConfig(n_beam_nodes=400, n_beams=25))
+    for limit in (1.0, 3.0):
+        t0 = time.perf_counter()
+        s = make_solver("cpsat").solve(inst, Stop(time_limit_s=limit), 0)
+        wall = time.perf_counter() - t0
+        assert wall <= 1.1 * limit + 0.5, f"{wall:.2f} s for a {limit} s limit"
+        assert s.extras["stopped_by"] == "time"
+        assert s.status in ("feasible", "unknown")  # the warm start, if it finished in time
+
+
+def test_work_budget_is_deterministic_for_any_worker_count():
+    inst = random_instance(11, GeneratorConfig(n_beam_nodes=60, n_beams=15))
+    stop = Stop(deterministic_time=0.5)
+    runs = [make_solver("cpsat", workers=w).solve(inst, stop, 0) for w in (1, 2, 2)]
+    assert {(r.sequence, r.extras["bound"]) for r in runs} == {(runs[0].sequence, runs[0].extras["bound"])}
+    assert runs[0].extras["search"] == "interleaved"
