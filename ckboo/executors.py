@@ -86,11 +86,13 @@ class ProcessExecutor:
 
     def __init__(self, workers: int, threads: int | None = None,
                  safety_cap_s: float = DEFAULT_SAFETY_CAP_S, poll_s: float = 0.2,
-                 grace_s: float = OVERRUN_GRACE_S):
+                 grace_s: float = OVERRUN_GRACE_S, fresh_process_per_job: bool = False):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
         self.grace_s = grace_s
+        # a new process for every job: its peak memory is then that job's (benchmarks)
+        self.fresh_process_per_job = fresh_process_per_job
         self.threads = threads or threads_per_job(workers)
         self.safety_cap_s = safety_cap_s
         self.poll_s = poll_s
@@ -120,6 +122,8 @@ class ProcessExecutor:
                             pool[k] = self._replace(ctx, w)
                         else:
                             w.job = None
+                            if self.fresh_process_per_job:
+                                pool[k] = self._replace(ctx, w)
                         done(job, outcome)
                         continue
                     limit = job.overrun_limit_s(self.safety_cap_s, self.grace_s)

@@ -14,7 +14,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -98,6 +98,14 @@ class Instance:
             out["clinical_order"] = list(self.clinical_order)
         out.update(self.extra)
         return out
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the fields only, not the cached matrices (a job sent to a worker process
+        carries its instance; the worker recomputes what it needs)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
 
     @cached_property
     def content_hash(self) -> str:

@@ -95,6 +95,7 @@ class JobOutcome:
     exec_time_s: float
     error: str = ""
     optimizes: bool = True
+    peak_rss_mb: float = math.nan  # the worker process's peak resident memory so far
 
     @property
     def failed(self) -> bool:
@@ -115,8 +116,14 @@ def execute(job: Job, threads: int | None = None) -> JobOutcome:
         sol = solver.solve(job.instance, job.stop, job.seed)
         elapsed = time.perf_counter() - t0
     except Exception as exc:  # a broken solver is a failed row, not a crash of the sweep
-        return JobOutcome(None, math.nan, f"{type(exc).__name__}: {exc}")
-    return JobOutcome(sol, elapsed, optimizes=optimizes)
+        return JobOutcome(None, math.nan, f"{type(exc).__name__}: {exc}", peak_rss_mb=_peak_rss_mb())
+    return JobOutcome(sol, elapsed, optimizes=optimizes, peak_rss_mb=_peak_rss_mb())
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
 # ----- the stored form of an outcome -------------------------------------------------------

@@ -138,7 +138,20 @@ def _params(time_limit: float | None, deterministic_time: float | None, workers:
     return solver
 
 
-def _solve_interruptibly(solver: cp_model.CpSolver, model: cp_model.CpModel) -> int:
+class _FirstSolution(cp_model.CpSolverSolutionCallback):
+    """Records when CP-SAT's search found its first incumbent (perf_counter seconds)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.at: float | None = None
+
+    def on_solution_callback(self) -> None:
+        if self.at is None:
+            self.at = time.perf_counter()
+
+
+def _solve_interruptibly(solver: cp_model.CpSolver, model: cp_model.CpModel,
+                         callback: cp_model.CpSolverSolutionCallback | None = None) -> int:
     """Solve in a helper thread while the main thread waits: Ctrl-C then reaches Python as
     KeyboardInterrupt, stops the search and goes on to the runner. (CP-SAT's own SIGINT
     handling would return the truncated search as if a limit had been reached, and the runner
@@ -149,7 +162,7 @@ def _solve_interruptibly(solver: cp_model.CpSolver, model: cp_model.CpModel) -> 
 
     def work() -> None:
         try:
-            out["code"] = solver.solve(model)
+            out["code"] = solver.solve(model, callback)
         finally:
             done.set()
 
@@ -212,7 +225,7 @@ class CpSatSolver(Solver):
     def solve(self, instance: Instance, stop: Stop = DEFAULT_STOP, seed: int = 0) -> Solution:
         t0 = time.perf_counter()
         tracker = stop.start(t0)
-        self._tracker = tracker
+        self._first_solution_at: float | None = None
         inst = instance
         warm: list[int] | None = None
         extras: dict = {"formulation": self.formulation,
@@ -244,6 +257,8 @@ class CpSatSolver(Solver):
             status, seq = "unknown", None
             extras["reason"] = "the wall limit passed while the model was being built or solved"
         extras["stopped_by"] = tracker.stopped_by or ("time" if tracker.out_of_time() else "completed")
+        if self._first_solution_at is not None:  # CP-SAT's own first incumbent, from the solve's start
+            extras["first_solution_s"] = self._first_solution_at - t0
         if self.log_path is not None:
             write_text_atomic(self.log_path, "\n".join(log_lines) + "\n")
         if status == "infeasible":
@@ -284,7 +299,10 @@ class CpSatSolver(Solver):
                          stop.kind == "work", seed, self.log_path is not None)
         if self.log_path is not None:
             solver.log_callback = log_lines.append
-        code = _solve_interruptibly(solver, model)
+        first = _FirstSolution()
+        code = _solve_interruptibly(solver, model, first)
+        if first.at is not None and self._first_solution_at is None:
+            self._first_solution_at = first.at
         used = float(solver.response_proto.deterministic_time)
         self._dtime_used += used
         if code in (cp_model.FEASIBLE, cp_model.UNKNOWN):
@@ -325,6 +343,7 @@ class CpSatSolver(Solver):
                         if k != inst.home:
                             m.add(lit + x[j, i] <= mod.y[k])
         m.minimize(sum(mod.obj))
+        _check(mod.deadline)
         if warm is not None:
             chosen = set(warm)
             for b in mod.beams:

@@ -81,13 +81,17 @@ class DqnGreedy(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import greedy_decode
+        from ckboo.rl.policy import DecodeTimeout, greedy_decode
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
         try:
             with torch_threads(INFERENCE_THREADS):
-                seq = greedy_decode(net, [instance])[0]
+                seq = greedy_decode(net, [instance], deadline=stop.start(t0).deadline)[0]
+        except DecodeTimeout as exc:
+            return make_solution(instance, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc), "stopped_by": "time"})
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         return make_solution(instance, self.name, seq, status="feasible",
@@ -116,14 +120,18 @@ class DqnSearch(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import sample_decode
+        from ckboo.rl.policy import DecodeTimeout, sample_decode
 
         t0 = time.perf_counter()
         tracker = stop.start(t0)
         net = _network(self.checkpoint)
         try:
             with torch_threads(INFERENCE_THREADS):
-                seqs = sample_decode(net, instance, self.k, self.tau, seed)
+                seqs = sample_decode(net, instance, self.k, self.tau, seed, deadline=tracker.deadline)
+        except DecodeTimeout as exc:
+            return make_solution(instance, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": str(exc), "stopped_by": "time"})
         except ValueError as exc:
             return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
         best = min(seqs, key=lambda s: evaluate(instance, s).total)

@@ -45,6 +45,12 @@ def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float],
     """Mean validation objective of the greedy policy against training time: left, the whole
     range between random's best and worst of 50 (log scale, the paper's view); right, a zoom on
     the DQN beside the heuristic, the demonstrator and the best known (exact) objective."""
+    from ckboo.registry import headline_solver, solvers_with_role
+    from ckboo.training.train_dqn import BASELINE_SOLVERS
+
+    color = {k: method_color(v) for k, v in BASELINE_SOLVERS.items()}  # the trainer's baselines
+    exact_color = method_color(next(iter(solvers_with_role("exact")), ""))
+    agent_color = method_color(headline_solver() or "")
     minutes = [float(r["time_s"]) / 60.0 for r in log]
     vals = [float(r["val_mean"]) for r in log]
     right = max(minutes + [1.0])
@@ -52,17 +58,17 @@ def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float],
     for k, ax in enumerate(axes):
         if k == 0:
             ax.fill_between([0, right], base["random_best"], base["random_worst"],
-                            color=method_color("random"), alpha=0.25, label="random: best to worst of 50")
-            ax.axhline(base["random_mean"], color=method_color("random"), lw=1, ls=":",
+                            color=color["random"], alpha=0.25, label="random: best to worst of 50")
+            ax.axhline(base["random_mean"], color=color["random"], lw=1, ls=":",
                        label="random: mean of 50")
-        ax.axhline(base["heuristic"], color=method_color("heuristic"), lw=1.5, label="heuristic")
+        ax.axhline(base["heuristic"], color=color["heuristic"], lw=1.5, label="heuristic")
         if "expert" in base:
-            ax.axhline(base["expert"], color=method_color("ils"), lw=1.2, ls="-.",
+            ax.axhline(base["expert"], color=color["expert"], lw=1.2, ls="-.",
                        label="demonstrator (ILS, stall 20)")
         if best_known is not None:
-            ax.axhline(best_known, color=method_color("cpsat"), lw=1.5, ls="--",
-                       label="best known (ILS 10 s, or CP-SAT where better)")
-        ax.plot(minutes, vals, "o-", color=method_color("dqn"), ms=3, label="DQN (greedy decoding)")
+            ax.axhline(best_known, color=exact_color, lw=1.5, ls="--",
+                       label="best known (long ILS, or CP-SAT where better)")
+        ax.plot(minutes, vals, "o-", color=agent_color, ms=3, label="DQN (greedy decoding)")
         switch = next((m for m, r in zip(minutes, log, strict=True) if r.get("phase") == "self-play"), None)
         if switch is not None and switch > 0:
             ax.axvline(switch, color="k", lw=0.8, ls=":", label="pre-training -> self-play")

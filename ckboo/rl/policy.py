@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections import defaultdict
 
 import numpy as np
@@ -20,18 +21,26 @@ def softmax_actions(q: torch.Tensor, tau: float, generator: torch.Generator | No
     return torch.multinomial(torch.softmax(logits, dim=1), 1, generator=generator).squeeze(1)
 
 
+class DecodeTimeout(TimeoutError):
+    """The wall limit passed during decoding (checked after every step)."""
+
+
 @torch.no_grad()
 def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
-            generator: torch.Generator | None = None) -> list[list[int]]:
+            generator: torch.Generator | None = None, deadline: float | None = None
+            ) -> list[list[int]]:
     """One trajectory per instance (same size); greedy when tau == 0, Boltzmann otherwise."""
     env = BatchEnv(stack_instances(insts), reward_scale=net.cfg.reward_scale)
     while not env.done:
+        if deadline is not None and time.perf_counter() >= deadline:
+            raise DecodeTimeout(f"wall limit reached after {env.t} of {env.d.n_beams} steps")
         q = net(env.state())
         env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
     return [row.tolist() for row in env.sequence]
 
 
-def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128) -> list[list[int]]:
+def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,
+                  deadline: float | None = None) -> list[list[int]]:
     """Greedy sequences for instances of any sizes (batched per size)."""
     groups: dict[tuple[int, int], list[int]] = defaultdict(list)
     for k, inst in enumerate(insts):
@@ -40,17 +49,19 @@ def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128) -> lis
     for idx in groups.values():
         for s in range(0, len(idx), batch):
             chunk = idx[s:s + batch]
-            for k, seq in zip(chunk, rollout(net, [insts[i] for i in chunk]), strict=True):
+            for k, seq in zip(chunk, rollout(net, [insts[i] for i in chunk], deadline=deadline),
+                              strict=True):
                 out[k] = seq
     return out
 
 
-def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int) -> list[list[int]]:
+def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int,
+                  deadline: float | None = None) -> list[list[int]]:
     """The greedy trajectory plus k - 1 Boltzmann samples, in one batch."""
     g = torch.Generator().manual_seed(int(seed))
-    seqs = rollout(net, [inst], 0.0)
+    seqs = rollout(net, [inst], 0.0, deadline=deadline)
     if k > 1:
-        seqs += rollout(net, [inst] * (k - 1), tau, g)
+        seqs += rollout(net, [inst] * (k - 1), tau, g, deadline=deadline)
     return [s for s in seqs if len(set(s)) == len(s)]
 
 

@@ -131,6 +131,10 @@ class InstanceStore:
                                self.feats[t], self.home[t], self.n_beams, self.ret[t])
 
 
+# the solvers behind the baseline keys of the training summary (Figure 4 colors them so)
+BASELINE_SOLVERS = {"random": "random", "heuristic": "heuristic", "expert": "ils"}
+
+
 def baselines(val, expert_max_stall: int) -> dict[str, float]:
     """Random, the heuristic and the demonstrator on ``val``, through the one runner."""
     res = solve_all(val, [SolverSpec("random"), SolverSpec("heuristic"),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -191,47 +190,19 @@ def test_sweep_config_runs_and_rejects_bad_fields(inst_dir, tmp_path, capsys):
         assert str(cfg) in err and msg in err, err
 
 
-def _start_dask_cluster(tmp_path: Path) -> tuple[str, list[subprocess.Popen]]:
-    dask = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
-    assert dask, "the dask command line (distributed) is not installed"
-    sched_file = tmp_path / "scheduler.json"
-    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
-                               "--no-dashboard", "--scheduler-file", str(sched_file)],
-                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    t0 = time.time()
-    while not sched_file.exists() or not sched_file.read_text().strip():
-        assert time.time() - t0 < 60, "dask scheduler did not start"
-        time.sleep(0.2)
-    address = json.loads(sched_file.read_text())["address"]
-    for _ in range(2):
-        procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--nworkers", "1",
-                                       "--no-dashboard", "--host", "127.0.0.1"], cwd=REPO_ROOT,
-                                      env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    from distributed import Client
-
-    with Client(address, timeout=60) as c:
-        c.wait_for_workers(2, timeout=90)
-    return address, procs
-
-
 @pytest.mark.slow
 def test_dask_cluster_gives_the_local_table(inst_dir, tmp_path):
     """A real scheduler and two real workers on 127.0.0.1, no mocks."""
-    address, procs = _start_dask_cluster(tmp_path)
-    try:
-        args = ["--instances", str(inst_dir), "--solvers", "ils,dqn,heuristic", "--no-fmo",
-                "--no-progress"]
+    from ckboo.dask_local import local_dask_cluster
+
+    args = ["--instances", str(inst_dir), "--solvers", "ils,dqn,heuristic", "--no-fmo",
+            "--no-progress"]
+    with local_dask_cluster(2) as address:
         assert main([*args, "--out", str(tmp_path / "local"), "--workers", "2"]) == 0
         assert main([*args, "--out", str(tmp_path / "dask"), "--scheduler", address]) == 0
-        pd.testing.assert_frame_equal(_table(tmp_path / "local"), _table(tmp_path / "dask"))
-        info = json.loads((tmp_path / "dask" / "run.json").read_text())
-        assert info["execution"]["executor"] == "dask" and info["execution"]["workers"] == 2
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(30)
+    pd.testing.assert_frame_equal(_table(tmp_path / "local"), _table(tmp_path / "dask"))
+    info = json.loads((tmp_path / "dask" / "run.json").read_text())
+    assert info["execution"]["executor"] == "dask" and info["execution"]["workers"] == 2
 
 
 def test_default_budgets_give_the_same_results_under_cpu_load(inst_dir, tmp_path):

@@ -1,3 +1,5 @@
+import time
+
 import pytest
 
 import solvers  # noqa: F401
@@ -41,3 +43,15 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
     inst = random_instance(1, GeneratorConfig(n_beam_nodes=20, n_beams=5))
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         make_solver("dqn", checkpoint=tmp_path / "none.pt").solve(inst, seed=0)
+
+
+def test_wall_limit_counts_the_decoding():
+    """1000 nodes: the greedy decode takes seconds; a 0.3 s limit is honored within 10 % + 0.5 s."""
+    from ckboo.stop import Stop
+
+    inst = random_instance(2, GeneratorConfig(n_beam_nodes=1000, n_beams=50))
+    for name in ("dqn", "dqn-search"):
+        t0 = time.perf_counter()
+        s = make_solver(name).solve(inst, Stop(time_limit_s=0.3), 0)
+        assert time.perf_counter() - t0 <= 1.1 * 0.3 + 0.5
+        assert s.status == "unknown" and "wall limit" in s.extras["reason"]
