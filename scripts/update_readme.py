@@ -1,9 +1,13 @@
-"""Regenerate the README's results section from a compare.py output folder (never typed by hand).
+"""Regenerate the README's result sections from the outputs that produced them (never typed by
+hand).
 
-    python scripts/update_readme.py results
+    python scripts/update_readme.py results [--scaling results/bench/scaling.csv]
+                                            [--exact results/bench/exact600]
 
-Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) in that folder and replaces
-the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``.
+Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) of the compare.py folder and
+replaces the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``; likewise the
+scaling table (``scaling:``) from ``scripts/bench_scaling.py``'s CSV and the exact benchmark
+(``exact:``) from the ``sweeps/exact600.toml`` run.
 """
 
 from __future__ import annotations
@@ -18,7 +22,73 @@ from ckboo.atomic import write_text_atomic
 from ckboo.paths import REPO_ROOT
 from ckboo.report.report import budgets_text, fmt_number
 
-BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+def replace_block(text: str, name: str, body: str, where: Path) -> str:
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    if begin not in text or end not in text:
+        raise SystemExit(f"{where}: markers {begin} / {end} not found")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{body}\n{end}{tail}"
+
+
+def scaling_markdown(df: pd.DataFrame) -> str:
+    """Median solve time (s) per solver and M at N = 25, the fitted exponent, peak memory."""
+    import numpy as np
+
+    sub = df[df["n_beams"] == 25]
+    ms = sorted(sub["n_nodes"].unique())
+    lines = ["| solver (N = 25) | " + " | ".join(f"M = {m}" for m in ms)
+             + " | exponent k (time ~ M^k) | peak RSS at M = 1000 (MB) |",
+             "|---|" + "---:|" * (len(ms) + 2)]
+    for solver, g in sub.groupby("solver", sort=False):
+        t = g.groupby("n_nodes")["wall_s"].median()
+        ok = t[np.isfinite(t) & (t > 0)]
+        k = np.polyfit(np.log(ok.index.to_numpy(float)), np.log(ok.to_numpy(float)), 1)[0] \
+            if len(ok) >= 2 else float("nan")
+        mem = g[g["n_nodes"] == max(ms)]["peak_rss_mb"].median()
+        fails = g.groupby("n_nodes")["status"].apply(lambda s: int((s == "failed").sum()))
+        cells = [fmt_number(t.get(m, float("nan")), ".3g")
+                 + (f" ({fails[m]} failed)" if fails.get(m) else "") for m in ms]
+        lines.append(f"| {solver} | " + " | ".join(cells) + f" | {fmt_number(k, '.2f')} | "
+                     f"{fmt_number(mem, ',.0f')} |")
+    gap = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["gap"].median()
+    first = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["first_solution_s"].median()
+    lines += ["", "cpsat at 60 s, median proven gap (time to CP-SAT's first own incumbent, s):", "",
+              "| M \\ N | " + " | ".join(str(n) for n in sorted(df["n_beams"].unique())) + " |",
+              "|---|" + "---:|" * df["n_beams"].nunique()]
+    for m in sorted(df["n_nodes"].unique()):
+        row = []
+        for n in sorted(df["n_beams"].unique()):
+            if (m, n) in gap.index:
+                row.append(f"{fmt_number(100 * gap[(m, n)], '.1f')} % "
+                           f"({fmt_number(first[(m, n)], '.1f')})")
+            else:
+                row.append("–")
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def exact_markdown(folder: Path) -> str:
+    df = pd.read_csv(folder / "table1.csv", keep_default_na=False, na_values=[""])
+    info = json.loads((folder / "run.json").read_text())
+    ex = df[df["solver"] == "cpsat"].set_index("instance")
+    ils = df[df["solver"] == "ils"].set_index("instance")
+    lines = [f"Produced by `{info['command']}` ({info['wall_s']['total'] / 60:.0f} min, "
+             f"{info['execution']['workers']} workers).", "",
+             "| instance | cpsat 600 s objective | bound | proven gap | status | ils objective |",
+             "|---|---:|---:|---:|---|---:|"]
+    def f4(v: float) -> str:
+        return fmt_number(v, ".4f")
+
+    for name in ex.index:
+        r = ex.loc[name]
+        other = ils.loc[name, "objective"] if name in ils.index else float("nan")
+        lines.append(f"| {name} | {f4(r['objective'])} | {f4(r['bound'])} | "
+                     f"{fmt_number(100 * r['gap'], '.1f')} % | {r['status']} | {f4(other)} |")
+    lines.append(f"| **mean** | {f4(ex['objective'].mean())} | {f4(ex['bound'].mean())} | "
+                 f"{fmt_number(100 * ex['gap'].mean(), '.1f')} % | | {f4(ils['objective'].mean())} |")
+    return "\n".join(lines) + "\n"
 
 
 def table_markdown(df: pd.DataFrame) -> str:
@@ -48,6 +118,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("results", type=Path, help="a compare.py output folder")
     p.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
+    p.add_argument("--scaling", type=Path, help="scripts/bench_scaling.py's CSV")
+    p.add_argument("--exact", type=Path, help="the exact benchmark's compare.py folder")
     a = p.parse_args()
     df = pd.read_csv(a.results / "table1.csv")
     info = json.loads((a.results / "run.json").read_text())
@@ -55,12 +127,12 @@ def main() -> None:
     body = (f"Produced by `{info['command']}` in {info['wall_s']['total']:.0f} s on "
             f"{info['cpu']['model']} ({info['cpu']['logical_cores']} cores), commit "
             f"`{(info['git']['commit'] or '?')[:12]}`; {lim}.\n\n{table_markdown(df)}")
-    text = a.readme.read_text(encoding="utf-8")
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{a.readme}: markers {BEGIN} / {END} not found")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    write_text_atomic(a.readme, f"{head}{BEGIN}\n{body}\n{END}{tail}")
+    text = replace_block(a.readme.read_text(encoding="utf-8"), "results", body, a.readme)
+    if a.scaling is not None:
+        text = replace_block(text, "scaling", scaling_markdown(pd.read_csv(a.scaling)), a.readme)
+    if a.exact is not None:
+        text = replace_block(text, "exact", exact_markdown(a.exact), a.readme)
+    write_text_atomic(a.readme, text)
     print(f"updated {a.readme}")
 
 

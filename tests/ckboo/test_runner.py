@@ -14,7 +14,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-import tests.plugins.misbehaving  # noqa: F401  (registers 'sleepy' and 'crasher' here too)
 from ckboo import harness
 from ckboo.cli import main
 from ckboo.executors import ProcessExecutor
@@ -150,9 +149,21 @@ def test_parallel_workers_give_the_serial_table(inst_dir, tmp_path):
     pd.testing.assert_frame_equal(_table(tmp_path / "one"), _table(tmp_path / "two"))
 
 
-def test_watchdog_records_timeouts_and_dead_workers(inst_dir, monkeypatch):
+@pytest.fixture
+def misbehaving(monkeypatch):
+    """'sleepy' and 'crasher' registered here and, through CKBOO_PLUGINS, in spawned workers;
+    unregistered afterwards (a run of all solvers elsewhere must not meet them)."""
+    from ckboo import registry
+    from tests.plugins import misbehaving as mb
+
+    for cls in (mb.IgnoresItsLimit, mb.DiesHard):
+        registry._REGISTRY.pop(cls.name, None)
+        monkeypatch.setitem(registry._REGISTRY, cls.name, cls)
     monkeypatch.setenv("CKBOO_PLUGINS", "tests.plugins.misbehaving")
     monkeypatch.setenv("CKBOO_SLEEPY_S", "30")
+
+
+def test_watchdog_records_timeouts_and_dead_workers(inst_dir, misbehaving):
     insts = [Instance.from_dict(json.loads(p.read_text())) for p in sorted(inst_dir.glob("*.json"))[:2]]
     specs = [harness.SolverSpec("sleepy", stops=(Stop(time_limit_s=0.5),)),
              harness.SolverSpec("crasher"), harness.SolverSpec("heuristic")]

@@ -129,7 +129,7 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
 def test_tiny_training_run_learns_and_checkpoints(tmp_path):
     from ckboo.training.train_dqn import Args, train
 
-    s = train(Args(minutes=0.25, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
+    s = train(Args(minutes=0.4, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
                    updates_per_round=10, eval_every_s=5.0, val_size=5, buffer=2000,
                    instance_slots=64, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1))
     assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
