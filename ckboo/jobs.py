@@ -27,17 +27,21 @@ from ckboo.solution import Solution, make_solution
 from ckboo.stop import Stop
 from ckboo.threads import set_job_threads
 
-PACKAGE_DIRS = ("ckboo", "solvers")
 REPO = Path(__file__).resolve().parent.parent
+# The code a job's result depends on: the core, the agent's pieces and the solvers. Editing the
+# report, the runner or the planning layer does not invalidate stored solves.
+SOLVING_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
+                "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/rl", "solvers")
 
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """sha256 over the Python sources of the package (sorted paths and contents), so results
-    of edited code are never mistaken for the current code's."""
+    """sha256 over the solving code's Python sources (sorted paths and contents), so results
+    of edited solvers are never mistaken for the current code's."""
     h = hashlib.sha256()
-    for d in PACKAGE_DIRS:
-        for f in sorted((REPO / d).rglob("*.py")):
+    for entry in SOLVING_CODE:
+        path = REPO / entry
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
             h.update(str(f.relative_to(REPO)).encode())
             h.update(f.read_bytes())
     return h.hexdigest()

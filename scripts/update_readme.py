@@ -71,11 +71,15 @@ def scaling_markdown(df: pd.DataFrame) -> str:
 
 def exact_markdown(folder: Path) -> str:
     df = pd.read_csv(folder / "table1.csv", keep_default_na=False, na_values=[""])
-    info = json.loads((folder / "run.json").read_text())
     ex = df[df["solver"] == "cpsat"].set_index("instance")
     ils = df[df["solver"] == "ils"].set_index("instance")
-    lines = [f"Produced by `{info['command']}` ({info['wall_s']['total'] / 60:.0f} min, "
-             f"{info['execution']['workers']} workers).", "",
+    if (folder / "run.json").is_file():
+        info = json.loads((folder / "run.json").read_text())
+        head = (f"Produced by `{info['command']}` ({info['wall_s']['total'] / 60:.0f} min, "
+                f"{info['execution']['workers']} workers).")
+    else:
+        head = f"From `{folder / 'table1.csv'}` (no run.json beside it)."
+    lines = [head, "",
              "| instance | cpsat 600 s objective | bound | proven gap | status | ils objective |",
              "|---|---:|---:|---:|---|---:|"]
     def f4(v: float) -> str:
