@@ -161,6 +161,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_USAGE
     try:
         return _run(argv, args, specs, paths, seeds, fmo, wall_cap, out)
+    except KeyboardInterrupt:  # after the solving (plan quality, report): every job is stored
+        print(f"\ncompare.py: interrupted; the finished jobs are kept in {out / 'jobs'}; run the "
+              "same command again to finish", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         lock.release()
 

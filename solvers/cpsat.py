@@ -364,7 +364,10 @@ class CpSatSolver(Solver):
         bound = self._bound(solver, code)
         if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
             return "unknown", None, bound
-        succ = {i: j for (i, j), lit in x.items() if solver.boolean_value(lit)}
+        # read the arcs among the selected nodes only: (N + 1)^2 look-ups, not all M^2 arcs
+        tour_nodes = [inst.home, *(b for b in mod.beams if solver.boolean_value(mod.y[b]))]
+        succ = {i: j for i in tour_nodes for j in tour_nodes
+                if (i, j) in x and solver.boolean_value(x[i, j])}
         seq = _sequence_from_successors(inst, succ)
         return ("optimal" if code == cp_model.OPTIMAL else "feasible"), seq, bound
 
