@@ -52,6 +52,8 @@ def scaling_markdown(df: pd.DataFrame) -> str:
                  + (f" ({fails[m]} failed)" if fails.get(m) else "") for m in ms]
         lines.append(f"| {solver} | " + " | ".join(cells) + f" | {fmt_number(k, '.2f')} | "
                      f"{fmt_number(mem, ',.0f')} |")
+    import numpy as np
+
     gap = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["gap"].median()
     first = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["first_solution_s"].median()
     lines += ["", "cpsat at 60 s, median proven gap (time to CP-SAT's first own incumbent, s):", "",
@@ -60,9 +62,11 @@ def scaling_markdown(df: pd.DataFrame) -> str:
     for m in sorted(df["n_nodes"].unique()):
         row = []
         for n in sorted(df["n_beams"].unique()):
-            if (m, n) in gap.index:
+            if (m, n) in gap.index and not np.isnan(gap[(m, n)]):
                 row.append(f"{fmt_number(100 * gap[(m, n)], '.1f')} % "
                            f"({fmt_number(first[(m, n)], '.1f')})")
+            elif (m, n) in gap.index:
+                row.append("no bound (model not built in time)")
             else:
                 row.append("–")
         lines.append(f"| {m} | " + " | ".join(row) + " |")
