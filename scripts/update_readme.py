@@ -52,8 +52,6 @@ def scaling_markdown(df: pd.DataFrame) -> str:
                  + (f" ({fails[m]} failed)" if fails.get(m) else "") for m in ms]
         lines.append(f"| {solver} | " + " | ".join(cells) + f" | {fmt_number(k, '.2f')} | "
                      f"{fmt_number(mem, ',.0f')} |")
-    import numpy as np
-
     gap = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["gap"].median()
     first = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["first_solution_s"].median()
     lines += ["", "cpsat at 60 s, median proven gap (time to CP-SAT's first own incumbent, s):", "",
