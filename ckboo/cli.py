@@ -199,19 +199,17 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
         if hasattr(executor, "close"):
             executor.close()
     wall["solve"] = time.perf_counter() - t_start
-    errors: list[str] = []
+    errors: dict[str, str] = {}
     pq = None
     if fmo:
         t0 = time.perf_counter()
         pq = harness.plan_quality(result, items, out, progress=not args.no_progress)
         errors = pq.errors
         wall["plan_quality"] = time.perf_counter() - t0
-        for e in errors:
+        for e in errors.values():
             print(f"compare.py: error: {e}", file=sys.stderr)
-    df = harness.table1(result, items, monitor_units=pq.monitor_units if pq else None)
-    for e in errors:  # a patient whose plan quality failed carries the error on its rows
-        name = e.split(":", 1)[0]
-        df.loc[df["instance"] == name, "error"] = e
+    df = harness.table1(result, items, monitor_units=pq.monitor_units if pq else None,
+                        errors=errors)
     written = [harness.write_table1(df, out)]
     print(harness.format_table1(df))
     t2 = pq.table2 if pq is not None else None

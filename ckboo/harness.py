@@ -235,9 +235,11 @@ class Interrupted(KeyboardInterrupt):
 # ----- Table 1, built once from the outcomes ----------------------------------------------
 def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
            monitor_units: Mapping[tuple[str, str], float] | None = None,
+           errors: Mapping[str, str] | None = None,
            time_model: TreatmentTimeModel = DEFAULT_TIME_MODEL) -> pd.DataFrame:
     """One row per job (and one failed row per instance that did not load), every number from
-    the one evaluator; ``monitor_units[(instance, method)]`` from plan quality, where known."""
+    the one evaluator; ``monitor_units[(instance, method)]`` from plan quality, where known;
+    ``errors[instance]`` (a failed plan quality) goes on that instance's rows."""
     rows = []
     methods = {j.method: j.solver for j in result.jobs} or {"": ""}
     for it in items:  # an instance that did not load: a failed row per method
@@ -250,7 +252,10 @@ def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
                 rows.append(row)
     mu = monitor_units or {}
     for job, out in result.pairs():
-        rows.append(_row(job, out, mu.get((job.instance.name, job.method)), time_model))
+        row = _row(job, out, mu.get((job.instance.name, job.method)), time_model)
+        if errors and job.instance.name in errors:
+            row["error"] = errors[job.instance.name]
+        rows.append(row)
     return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
 
 
@@ -306,7 +311,8 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
     from ckboo.planning import plan_quality as pq
     from ckboo.report.plan_figures import plot_dose_wash, plot_dvh
 
-    t2, checks, errors, figures = [], [], [], []
+    t2, checks, figures = [], [], []
+    errors: dict[str, str] = {}
     mu: dict[tuple[str, str], float] = {}
     by_instance: dict[str, dict[str, list[int]]] = {}
     for job, out in result.pairs():
@@ -321,7 +327,7 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
         try:
             pp = pq.plan_patient(it.name, seqs, progress=progress)
         except Exception as exc:  # one patient's failure must not lose the others
-            errors.append(f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}")
+            errors[it.name] = f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}"
             continue
         for method, plan in pp.plans.items():
             mu[it.name, method] = plan.total_mu
@@ -353,7 +359,7 @@ class PlanQuality:
     table2: pd.DataFrame
     checks: pd.DataFrame
     monitor_units: dict[tuple[str, str], float]
-    errors: list[str]
+    errors: dict[str, str]  # instance -> message
     figures: list[Path]
 
 

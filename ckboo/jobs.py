@@ -18,7 +18,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +71,7 @@ class Job:
                 "fingerprint": dict(self.fingerprint), "stop": self.stop.as_dict(),
                 "seed": self.seed, "code": code_version()}
 
-    @property
+    @cached_property
     def key(self) -> str:
         blob = json.dumps(self.key_fields(), sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:32]
