@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ckboo import harness
 from ckboo.atomic import write_text_atomic
-from ckboo.executors import DEFAULT_SAFETY_CAP_S, make_executor
+from ckboo.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S, make_executor
 from ckboo.jobstore import JobStore, OutputDirError, RunLock, prepare_out_dir
 from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names, solvers_with_role
@@ -66,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send the jobs to this Dask distributed scheduler instead")
     p.add_argument("--wall-cap", type=float, default=DEFAULT_SAFETY_CAP_S, metavar="S",
                    help="safety cap on the wall time of a work budget; a job that runs past "
-                        "2x its limit + 30 s is recorded as failed: timeout "
+                        f"2x its limit + {OVERRUN_GRACE_S:g} s is recorded as failed: timeout "
                         f"(default {DEFAULT_SAFETY_CAP_S:g})")
     p.add_argument("--fresh", action="store_true", help="recompute every job (clear the job store)")
     p.add_argument("--no-fmo", action="store_true",
@@ -182,6 +182,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
         if n:
             print(f"--fresh: removed {n} stored job(s)", file=sys.stderr)
     jobs = harness.make_jobs(items, specs, seeds, wall_cap_s=wall_cap)
+    n_jobs = len({j.key for j in jobs})
     try:
         executor = make_executor(args.workers, args.scheduler, safety_cap_s=wall_cap)
     except OSError as exc:
@@ -191,7 +192,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
         result = harness.run(jobs, executor, store=store, progress=not args.no_progress)
     except harness.Interrupted as exc:
         r = exc.result
-        print(f"\ncompare.py: interrupted: {r.finished} of {len({j.key for j in jobs})} jobs finished "
+        print(f"\ncompare.py: interrupted: {r.finished} of {n_jobs} jobs finished "
               f"and are kept in {store.dir}; run the same command again to resume "
               "(--fresh to start over)", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -238,7 +239,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
                            files=[*names, "run.json"], exit_code=code, out_dir=out,
                            execution={"executor": getattr(executor, "name", "serial"),
                                       "workers": getattr(executor, "workers", 1),
-                                      "jobs": len({j.key for j in jobs}),
+                                      "jobs": n_jobs,
                                       "computed": result.computed, "reused": result.reused})
     rel = {k: [str(Path(f).relative_to(out)) for f in v] for k, v in report_figures.items()}
     write_text_atomic(out / "report.md", report.write_report(
@@ -252,9 +253,10 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
           + ", ".join(Path(f).name for f in written) + f" and {n_fig} figures"
           + f" ({wall['total']:.0f} s; {result.computed} jobs solved, {result.reused} read back "
             f"from {out / 'jobs'})")
-    hit_cap = [r for r in df.itertuples() if r.budget_kind == "work" and '"stopped_by": "time"' in r.extras]
+    hit_cap = sum(1 for j, o in result.pairs() if j.stop.kind == "work" and o.solution is not None
+                  and o.solution.extras.get("stopped_by") == "time")
     if hit_cap:
-        print(f"compare.py: warning: {len(hit_cap)} job(s) with a work budget stopped at the wall "
+        print(f"compare.py: warning: {hit_cap} job(s) with a work budget stopped at the wall "
               "cap (--wall-cap); their results depend on the machine's speed", file=sys.stderr)
     if code:
         print(f"compare.py: {len(failed)} job(s) failed, {len(errors)} plan-quality error(s)",

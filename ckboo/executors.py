@@ -28,11 +28,16 @@ from multiprocessing.connection import Connection, wait
 from typing import Any
 
 from ckboo.jobs import Job, JobOutcome, execute
-from ckboo.threads import cores, threads_per_job
+from ckboo.threads import threads_per_job
 
 Done = Callable[[Job, JobOutcome], None]
 DEFAULT_SAFETY_CAP_S = 600.0  # a work budget's wall cap, for the overrun watchdog
 OVERRUN_GRACE_S = 30.0  # a job is given up after 2 x its wall limit + this
+
+
+def _timed_out(elapsed: float, limit: float, grace_s: float) -> JobOutcome:
+    return JobOutcome(None, float("nan"), f"timeout: no result after {elapsed:.0f} s (limit "
+                                          f"{limit:.0f} s = 2 x the budget + {grace_s:g} s)")
 
 
 class SerialExecutor:
@@ -129,11 +134,11 @@ class ProcessExecutor:
                     limit = job.overrun_limit_s(self.safety_cap_s, self.grace_s)
                     elapsed = time.perf_counter() - w.started
                     if elapsed > limit or not w.proc.is_alive():
-                        why = (f"timeout: no result after {elapsed:.0f} s (limit {limit:.0f} s = "
-                               f"2 x the budget + {self.grace_s:g} s)" if w.proc.is_alive()
-                               else f"worker died (exit code {w.proc.exitcode})")
+                        outcome = (_timed_out(elapsed, limit, self.grace_s) if w.proc.is_alive()
+                                   else JobOutcome(None, float("nan"),
+                                                   f"worker died (exit code {w.proc.exitcode})"))
                         pool[k] = self._replace(ctx, w)
-                        done(job, JobOutcome(None, float("nan"), why))
+                        done(job, outcome)
         finally:
             for w in pool:
                 w.stop()
@@ -189,9 +194,7 @@ class DaskExecutor:
                     if now - t0 > limit:
                         running.pop(fut)
                         fut.cancel()
-                        done(job, JobOutcome(None, float("nan"),
-                                             f"timeout: no result after {now - t0:.0f} s "
-                                             f"(limit {limit:.0f} s = 2 x the budget + 30 s)"))
+                        done(job, _timed_out(now - t0, limit, OVERRUN_GRACE_S))
         except BaseException:
             for fut in running:
                 fut.cancel()
@@ -210,4 +213,4 @@ def make_executor(workers: int = 1, scheduler: str | None = None,
     return ProcessExecutor(workers, safety_cap_s=safety_cap_s)
 
 
-__all__ = ["DaskExecutor", "ProcessExecutor", "SerialExecutor", "cores", "make_executor"]
+__all__ = ["DaskExecutor", "ProcessExecutor", "SerialExecutor", "make_executor"]

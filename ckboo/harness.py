@@ -163,7 +163,6 @@ class RunResult:
     outcomes: dict[str, JobOutcome] = field(default_factory=dict)
     reused: int = 0
     computed: int = 0
-    interrupted: bool = False
 
     def pairs(self) -> list[tuple[Job, JobOutcome]]:
         return [(j, self.outcomes[j.key]) for j in self.jobs if j.key in self.outcomes]
@@ -217,7 +216,6 @@ def run(jobs: Sequence[Job], executor: Any = None, *, store: JobStore | None = N
         if todo:
             executor.run(todo, done)
     except KeyboardInterrupt:
-        res.interrupted = True
         raise Interrupted(res) from None
     finally:
         bar.close()

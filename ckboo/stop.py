@@ -158,8 +158,6 @@ class Tracker:
         left = self.remaining()
         return Tracker(stop.with_wall_cap(None if math.isinf(left) else left))
 
-    def summary(self) -> dict[str, Any]:
-        return {"iterations": self.iterations, "stopped_by": self.stopped_by or "completed"}
 
 
 NO_LIMIT = Stop()

@@ -58,7 +58,7 @@ FORMULATIONS = ("circuit", "lazy")
 
 
 class OutOfTime(Exception):
-    """The wall limit passed while the model was being built."""
+    """The wall limit passed while the model was being built, or before a search could start."""
 
 
 def _check(deadline: float | None) -> None:
@@ -190,9 +190,10 @@ def _sequence_from_successors(inst: Instance, succ: dict[int, int]) -> list[int]
 
 @register
 class CpSatSolver(Solver):
-    """Default budget: 5 units of CP-SAT's deterministic time (about 10 s of search on these
-    2 cores) in its interleaved, deterministic search, after an ILS warm start with the ``ils``
-    default work budget: the same objective, bound and sequence on any machine. With a wall
+    """Default budget: 5 units of CP-SAT's deterministic time (about 14 s of search on these
+    2 cores, 17 s in all on patient1) in its interleaved, deterministic search, after an ILS
+    warm start with the ``ils`` default work budget: the same objective, bound and sequence on
+    any machine. With a wall
     limit only (a timing study) it runs CP-SAT's parallel portfolio instead, and the warm start
     gets at most ``hint_fraction`` of the time. Either way the wall limit counts everything:
     the warm start, building the model (which stops at the limit on large instances) and the

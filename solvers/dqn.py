@@ -57,6 +57,13 @@ def _dead_end(instance: Instance, solver: str, t0: float, seed: int, why: str) -
                          wall_time_s=time.perf_counter() - t0, seed=seed, extras={"reason": reason})
 
 
+def _decode_timed_out(instance: Instance, solver: str, t0: float, seed: int,
+                      exc: Exception) -> Solution:
+    """The wall limit passed while decoding: no solution, and the row says why."""
+    return make_solution(instance, solver, None, status="unknown", wall_time_s=time.perf_counter() - t0,
+                         seed=seed, extras={"reason": str(exc), "stopped_by": "time"})
+
+
 class _CheckpointSolver(Solver):
     checkpoint: str
 
@@ -66,8 +73,8 @@ class _CheckpointSolver(Solver):
 
 @register
 class DqnGreedy(_CheckpointSolver):
-    """The paper's DQN: one greedy rollout (no budget to spend; a wall limit is not checked
-    inside the 0.05 s decode)."""
+    """The paper's DQN: one greedy rollout (no budget to spend; a wall limit is checked after
+    every decoding step, and a decode it cuts short gives status ``unknown``)."""
 
     name = "dqn"
     role = "learned"
@@ -89,9 +96,7 @@ class DqnGreedy(_CheckpointSolver):
             with torch_threads(INFERENCE_THREADS):
                 seq = greedy_decode(net, [instance], deadline=stop.start(t0).deadline)[0]
         except DecodeTimeout as exc:
-            return make_solution(instance, self.name, None, status="unknown",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc), "stopped_by": "time"})
+            return _decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         return make_solution(instance, self.name, seq, status="feasible",
@@ -129,9 +134,7 @@ class DqnSearch(_CheckpointSolver):
             with torch_threads(INFERENCE_THREADS):
                 seqs = sample_decode(net, instance, self.k, self.tau, seed, deadline=tracker.deadline)
         except DecodeTimeout as exc:
-            return make_solution(instance, self.name, None, status="unknown",
-                                 wall_time_s=time.perf_counter() - t0, seed=seed,
-                                 extras={"reason": str(exc), "stopped_by": "time"})
+            return _decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:
             return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
         best = min(seqs, key=lambda s: evaluate(instance, s).total)

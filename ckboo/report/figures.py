@@ -15,8 +15,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+import solvers  # noqa: E402, F401  (registers every solver: colors are their metadata)
 from ckboo.atomic import write_bytes_atomic  # noqa: E402
 from ckboo.instance import Instance  # noqa: E402
+from ckboo.registry import (  # noqa: E402
+    UnknownSolverError,
+    headline_solver,
+    solver_class,
+    solvers_with_role,
+)
 
 UNKNOWN_COLOR = "tab:olive"
 
@@ -31,9 +38,6 @@ def save_figure(fig: plt.Figure, path: Path, dpi: int = 100) -> Path:
 
 def method_color(method: str) -> str:
     """The solver's own color (its ``color`` metadata); olive for a name no solver has."""
-    import solvers  # noqa: F401
-    from ckboo.registry import UnknownSolverError, solver_class
-
     try:
         return solver_class(method).color
     except UnknownSolverError:
@@ -45,8 +49,7 @@ def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float],
     """Mean validation objective of the greedy policy against training time: left, the whole
     range between random's best and worst of 50 (log scale, the paper's view); right, a zoom on
     the DQN beside the heuristic, the demonstrator and the best known (exact) objective."""
-    from ckboo.registry import headline_solver, solvers_with_role
-    from ckboo.training.train_dqn import BASELINE_SOLVERS
+    from ckboo.training.train_dqn import BASELINE_SOLVERS  # the trainer imports this module
 
     color = {k: method_color(v) for k, v in BASELINE_SOLVERS.items()}  # the trainer's baselines
     exact_color = method_color(next(iter(solvers_with_role("exact")), ""))

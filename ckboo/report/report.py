@@ -21,7 +21,9 @@ from typing import Any
 
 import pandas as pd
 
+import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
 from ckboo.paths import REPO_ROOT
+from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
 
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
@@ -30,36 +32,33 @@ OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Co
 RUN_MARKER = "ckboo-run/1"  # run.json files this suite wrote carry it; cleanup trusts no other
 
 
-def _exact() -> str:
-    import solvers  # noqa: F401
-    from ckboo.registry import solvers_with_role
+def _first_with_role(role: str) -> str:
+    return next(iter(solvers_with_role(role)), "")
 
-    return next(iter(solvers_with_role("exact")), "")
+
+def _exact() -> str:
+    return _first_with_role("exact")
 
 
 def _reference() -> str:
-    import solvers  # noqa: F401
-    from ckboo.registry import solvers_with_role
-
-    return next(iter(solvers_with_role("reference")), "")
+    return _first_with_role("reference")
 
 
 def _primary() -> str:
-    import solvers  # noqa: F401
-    from ckboo.registry import headline_solver
-
     return headline_solver() or ""
+
+
+def _solver_attr(method: str, attr: str) -> Any:
+    """A class attribute of the solver behind ``method`` (None for a name no solver has)."""
+    try:
+        return getattr(solver_class(method), attr, None)
+    except UnknownSolverError:
+        return None
 
 
 def paper_name(method: str) -> str | None:
     """The paper's name for one of our methods (via the solver's metadata), or None."""
-    import solvers  # noqa: F401
-    from ckboo.registry import UnknownSolverError, solver_class
-
-    try:
-        return solver_class(method).paper_name
-    except UnknownSolverError:
-        return None
+    return _solver_attr(method, "paper_name")
 
 
 def fmt_number(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
@@ -369,12 +368,7 @@ def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:
 
 def _training_dir(method: str) -> Path | None:
     """Where a learned solver keeps its training log (its class's ``training_dir``)."""
-    from ckboo.registry import UnknownSolverError, solver_class
-
-    try:
-        d = getattr(solver_class(method), "training_dir", None)
-    except UnknownSolverError:
-        return None
+    d = _solver_attr(method, "training_dir")
     return Path(d) if d is not None else None
 
 
