@@ -19,7 +19,8 @@ The default source, :class:`PatientFeatureSource`, is the paper's: each node's c
 the per-structure features of one beam drawn at random from the pooled beams of the three
 phantom patients (``instances/patients``). :class:`ParametricDoseSource` is a geometric
 stand-in (a random lung layout per instance; an organ's dose is high when the beam enters
-through it, lower when it exits through it) kept for generalization tests.
+through it, lower when it exits through it). The wider family of distributions the learned
+solvers train on, and the held-out generalization suite, are :mod:`ckboo.family`.
 
 Default spread constant K = 0.002: on 100-node sphere instances with N = 25 it makes the three
 terms of the greedy heuristic's solution the same order (distance 5.1, dose 4.4, spread 2.9 on
@@ -141,29 +142,6 @@ class PatientFeatureSource:
         size = next(iter(self.pool.values())).size
         idx = rng.integers(0, size, directions.shape[0])
         return {k: v[idx] for k, v in self.pool.items()}
-
-
-@dataclass(frozen=True)
-class LogNormalDoseSource:
-    """Doses unlike the training set's, for generalization tests: every structure's dose drawn
-    independently from a log-normal with the log-mean and log-spread of the patients' pool."""
-
-    log_mean: dict[str, float]
-    log_std: dict[str, float]
-    roles: dict[str, dict[str, float | str]]
-
-    @classmethod
-    def from_pool(cls, src: PatientFeatureSource) -> LogNormalDoseSource:
-        logs = {k: np.log(np.maximum(v, 1e-6)) for k, v in src.pool.items()}
-        return cls({k: float(v.mean()) for k, v in logs.items()},
-                   {k: float(v.std()) for k, v in logs.items()}, src.roles)
-
-    def structures(self) -> dict[str, dict[str, float | str]]:
-        return {k: dict(v) for k, v in self.roles.items()}
-
-    def clean_doses(self, rng: np.random.Generator, directions: np.ndarray) -> dict[str, np.ndarray]:
-        n = directions.shape[0]
-        return {k: np.exp(rng.normal(self.log_mean[k], self.log_std[k], n)) for k in self.log_mean}
 
 
 _DEFAULT_SOURCE: PatientFeatureSource | None = None

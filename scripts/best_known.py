@@ -2,6 +2,7 @@
 known" in the suite (report, Figure 4, the DQN benchmarks).
 
     python scripts/best_known.py --set validation [--workers 2] [--stall 1000]
+    python scripts/best_known.py --set generalization        # every held-out family's folder
 
 Runs ``ils`` with a long stall (1,000 kicks without improvement, a work budget: the same
 numbers on any machine) through the one runner, and keeps per instance the best of it and of
@@ -30,15 +31,29 @@ EXACT_TABLE = RESULTS_DIR / "bench" / "exact600" / "table1.csv"
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--set", default="validation", choices=["validation", "test"])
+    p.add_argument("--set", default="validation",
+                   help="a folder under instances/ (validation, test, generalization/M-300, ...); "
+                        "'generalization' runs every family of the suite")
     p.add_argument("--stall", type=int, default=1000)
     p.add_argument("--workers", type=int, default=1)
     a = p.parse_args()
-    folder = INSTANCES_DIR / a.set
-    items = load_all(sorted(folder.glob("*.json")))
+    if a.set == "generalization":
+        for family in sorted(d.name for d in (INSTANCES_DIR / "generalization").iterdir() if d.is_dir()):
+            best_known(f"generalization/{family}", a.stall, a.workers)
+    else:
+        best_known(a.set, a.stall, a.workers)
+
+
+def best_known(which: str, stall: int, workers: int) -> None:
+    folder = INSTANCES_DIR / which
+    files = sorted(folder.glob("*.json"))
+    if not files:
+        raise SystemExit(f"best_known: no instance files in {folder}")
+    items = load_all(files)
+    a = argparse.Namespace(set=which, stall=stall, workers=workers)
     stop = Stop(max_stall=a.stall, max_iterations=20 * a.stall)
     jobs = make_jobs(items, [SolverSpec("ils", stops=(stop,))], [0])
-    store = JobStore(REPO_ROOT / "runs" / f"best_known_{a.set}")  # resumable; not in git
+    store = JobStore(REPO_ROOT / "runs" / f"best_known_{a.set.replace('/', '_')}")  # resumable; not in git
     res = run(jobs, make_executor(a.workers), store=store, desc=f"best known ({a.set})")
     rows = []
     for job, out in res.pairs():

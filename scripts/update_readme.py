@@ -3,11 +3,13 @@ hand).
 
     python scripts/update_readme.py results [--scaling results/bench/scaling.csv]
                                             [--exact results/bench/exact600]
+                                            [--generalization results/bench/generalization.csv]
 
 Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) of the compare.py folder and
 replaces the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``; likewise the
 scaling table (``scaling:``) from ``scripts/bench_scaling.py``'s CSV and the exact benchmark
-(``exact:``) from the ``sweeps/exact600.toml`` run.
+(``exact:``) from the ``sweeps/exact600.toml`` run, and the generalization table
+(``generalization:``) from ``scripts/bench_generalization.py`` (the same table report.md shows).
 """
 
 from __future__ import annotations
@@ -126,6 +128,7 @@ def main() -> None:
     p.add_argument("--readme", type=Path, default=REPO_ROOT / "README.md")
     p.add_argument("--scaling", type=Path, help="scripts/bench_scaling.py's CSV")
     p.add_argument("--exact", type=Path, help="the exact benchmark's compare.py folder")
+    p.add_argument("--generalization", type=Path, help="scripts/bench_generalization.py's CSV")
     a = p.parse_args()
     df = pd.read_csv(a.results / "table1.csv")
     info = json.loads((a.results / "run.json").read_text())
@@ -138,6 +141,11 @@ def main() -> None:
         text = replace_block(text, "scaling", scaling_markdown(pd.read_csv(a.scaling)), a.readme)
     if a.exact is not None:
         text = replace_block(text, "exact", exact_markdown(a.exact), a.readme)
+    if a.generalization is not None:
+        from ckboo.report.report import generalization_md
+
+        text = replace_block(text, "generalization", "\n".join(generalization_md(a.generalization)),
+                             a.readme)
     write_text_atomic(a.readme, text)
     print(f"updated {a.readme}")
 

@@ -7,6 +7,10 @@ The network is loaded once per process from the shipped checkpoint
 solver runs. Inference runs on one torch thread (set, then restored): for a batch this small,
 more threads only add synchronization, and on a busy machine they made it ten times slower.
 The job store's key holds the checkpoint's content hash, so a new checkpoint is a new job.
+
+An instance outside the checkpoint's training domain (:mod:`ckboo.rl.domain`: node count, N, K,
+the normalized feature ranges) is still solved, and the row's ``extras['warnings']`` says what
+lies outside (report.md lists them).
 """
 
 from __future__ import annotations
@@ -31,11 +35,26 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
 
 
 @lru_cache(maxsize=4)
-def _network(path: str):
+def _loaded(path: str):
+    """(network, training-domain ranges) of a checkpoint, loaded once per process."""
     from ckboo.rl.checkpoint import load_checkpoint
 
-    net, _ = load_checkpoint(path)
-    return net
+    net, meta = load_checkpoint(path)
+    return net, meta.get("domain") or {}
+
+
+def _network(path: str):
+    return _loaded(path)[0]
+
+
+def domain_warnings(instance: Instance, checkpoint: str) -> list[str]:
+    """What of ``instance`` lies outside the checkpoint's training domain (empty: nothing)."""
+    from ckboo.rl.domain import outside
+
+    ranges = _loaded(checkpoint)[1]
+    if not ranges:
+        return [f"checkpoint {Path(checkpoint).name} records no training domain: unchecked"]
+    return outside(instance, ranges)
 
 
 @lru_cache(maxsize=4)
@@ -62,6 +81,11 @@ def _decode_timed_out(instance: Instance, solver: str, t0: float, seed: int,
     """The wall limit passed while decoding: no solution, and the row says why."""
     return make_solution(instance, solver, None, status="unknown", wall_time_s=time.perf_counter() - t0,
                          seed=seed, extras={"reason": str(exc), "stopped_by": "time"})
+
+
+def _extras(instance: Instance, checkpoint_path: str, **extras: Any) -> dict[str, Any]:
+    warnings = domain_warnings(instance, checkpoint_path)
+    return {**extras, "warnings": warnings} if warnings else extras
 
 
 class _CheckpointSolver(Solver):
@@ -101,7 +125,8 @@ class DqnGreedy(_CheckpointSolver):
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
-                             extras={"checkpoint": Path(self.checkpoint).name})
+                             extras=_extras(instance, self.checkpoint,
+                                            checkpoint=Path(self.checkpoint).name))
 
 
 @register
@@ -142,8 +167,8 @@ class DqnSearch(_CheckpointSolver):
         seq, stats = polish(instance, best, tracker, seed=seed)
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
-                             extras={"rollouts": len(seqs), "rollout_objective": rollout_obj,
-                                     **stats})
+                             extras=_extras(instance, self.checkpoint, rollouts=len(seqs),
+                                            rollout_objective=rollout_obj, **stats))
 
 
 @register

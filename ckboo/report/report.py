@@ -5,10 +5,12 @@ the derived comparisons, figures, one generated paragraph per patient) and ``res
 Every number in the report is read from the harness's tables (``table1.csv``, ``table2.csv``,
 ``clinical_check.csv``), which are themselves recomputable from the exported sequences; the
 paper's values come from :mod:`ckboo.report.paper` and are labelled with the table they are copied from.
+The generalization table is read from ``results/bench/generalization.csv`` (its own benchmark).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
@@ -22,13 +24,14 @@ from typing import Any
 import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
-from ckboo.paths import REPO_ROOT
+from ckboo.paths import REPO_ROOT, RESULTS_DIR
 from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
 
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
             "matplotlib", "tqdm")
 OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
+GENERALIZATION_CSV = RESULTS_DIR / "bench" / "generalization.csv"
 RUN_MARKER = "ckboo-run/1"  # run.json files this suite wrote carry it; cleanup trusts no other
 
 
@@ -277,6 +280,36 @@ def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> s
     return " ".join(parts)
 
 
+def warnings_md(df: pd.DataFrame) -> list[str]:
+    """One bullet per row whose solver warned (e.g. the DQN on an instance outside its training
+    domain): the answer is still in the tables, and this says how far to trust it."""
+    out = []
+    for r in df.itertuples():
+        try:
+            extras = json.loads(r.extras) if isinstance(r.extras, str) and r.extras else {}
+        except json.JSONDecodeError:
+            continue
+        for w in extras.get("warnings", []) if isinstance(extras, dict) else []:
+            out.append(f"- {r.instance} / `{r.method}`: {w}")
+    return out or ["No solver warned: every learned-solver answer came from inside its "
+                   "checkpoint's training domain."]
+
+
+def generalization_md(path: Path) -> list[str]:
+    """The generalization benchmark's table (``scripts/bench_generalization.py``), if it ran."""
+    if not path.is_file():
+        return [f"Not run (`python scripts/bench_generalization.py` writes `{path.name}`)."]
+    g = pd.read_csv(path)
+    methods = list(dict.fromkeys(g["method"]))
+    header = ["Set", "n"] + [f"{m}" for m in methods]
+    rows = []
+    for name, part in g.groupby("set", sort=False):
+        cells = {r.method: f"{r.mean_objective:.3f} ({100 * r.mean_gap:+.1f} %)" for r in part.itertuples()}
+        rows.append([str(name), str(int(part["n_instances"].iloc[0]))] + [cells.get(m, "–") for m in methods])
+    return (["Mean objective per set (mean gap to the best known in brackets), every method at its "
+             "default work budget.", ""] + _table(header, rows))
+
+
 def method_mapping(methods: Sequence[str]) -> str:
     """'The paper's DQN is `dqn`, its Gurobi is `cpsat`, ...; `ils` goes beyond the paper.'"""
     ours = [(m, paper_name(m)) for m in methods]
@@ -309,6 +342,9 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
     L += ["## Summary per patient", ""]
     for inst in instances:
         L += [f"- **{inst}.** {paragraph(df, checks, inst)}"]
+    L += ["", "## Warnings", ""] + warnings_md(df)
+    L += ["", "## Generalization: held-out instance families", ""]
+    L += generalization_md(Path(info.get("generalization_csv", GENERALIZATION_CSV)))
     L += ["", "## Table 1: objective, execution time, arm distance, treatment time", "",
           "Paper values copied from its Table 1.", ""]
     for inst in instances:

@@ -10,7 +10,7 @@ import torch
 from ckboo.atomic import write_bytes_atomic
 from ckboo.rl.model import ModelConfig, QNetwork
 
-FORMAT = "ckboo-dqn/1"
+FORMAT = "ckboo-dqn/2"  # /2: per-instance normalized inputs (ckboo.rl.env); /1 nets do not load
 
 
 class CheckpointError(ValueError):

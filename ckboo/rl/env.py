@@ -1,4 +1,5 @@
-"""The beam-orientation MDP (paper 3.5), one instance or a batch of them as tensors.
+"""The beam-orientation MDP (paper 3.5), one instance or a batch of them as tensors, and the
+network's view of an instance.
 
 State: the ordered partial trajectory (home first). Action: the next beam, among the unvisited
 nodes reachable over an allowed edge (on the last step also allowed back to home when the
@@ -6,12 +7,30 @@ instance returns). Reward of a step: -(leg distance + the new beam's dose term +
 against the beams already chosen), and the last step also pays the return leg. Paying the spread
 incrementally instead of all at the terminal step (the paper's form, ``shaped=False``) is
 potential-based with undiscounted returns: every trajectory's return is unchanged, and equals
-minus the shared evaluator's total (tested). Rewards are multiplied by ``reward_scale`` to keep
-them near zero for the network (the paper's gamma).
+minus the shared evaluator's total (tested). For the network, rewards are divided by the
+instance's typical step cost sigma (:func:`instance_scales`: median nearest-neighbour leg +
+median beam score + median nearest-neighbour spread) and multiplied by ``reward_scale``, so
+that Q-values have the same size on every instance; a positive factor per instance does not
+change which trajectory is best.
 
-:class:`BooEnv` is the Gymnasium-style single-instance interface (``reset``/``step``, action
-mask, seedable); :class:`BatchEnv` steps many same-size instances at once for training and
-greedy decoding.
+What the network sees (:func:`static_features`), and the invariances that follow:
+
+- Coordinates relative to the isocenter in units of L, distances in units of L, cosines between
+  beam axes. **Exact:** translating every coordinate (isocenter included), and scaling all of
+  them by one factor, leaves every input unchanged.
+- No node index anywhere (no positional encoding, ranks computed per value). **Exact:**
+  renumbering the nodes (home included) renumbers the decisions and changes nothing else.
+- Dose features relative to the instance's own median (log ratio, clipped at e^+-5) and the
+  rank of each beam's score; step costs in units of sigma, log-compressed. Scaling every dose by
+  c therefore changes only the bounded context below; the policy's response to that (the
+  trade-off between travel and dose moves) is **learned** from the training family, which spans
+  c = 0.1 to 10.
+- Context, bounded: log(median dose / sigma), log(median leg / sigma), log(median spread /
+  sigma) (each clipped to [-8, 0] / 4), K as log1p(K / 0.002) / log1p(10), N / 40, N / M and
+  return_home; steps left enter the head. How to use them is **learned**.
+
+:class:`BatchEnv` steps many same-size instances at once for training and greedy decoding;
+:class:`BooEnv` is one instance; the Gymnasium environment (:mod:`ckboo.rl.gym_env`) wraps it.
 """
 
 from __future__ import annotations
@@ -33,10 +52,11 @@ class InstanceTensors:
     score: torch.Tensor  # (B, n) dose term per node (0 at home)
     spread: torch.Tensor  # (B, n, n)
     cos: torch.Tensor  # (B, n, n) cosine of the angle between beam axes
-    node_feats: torch.Tensor  # (B, n, F) static node features
+    node_feats: torch.Tensor  # (B, n, F) static node features + the instance's context
     home: torch.Tensor  # (B,) long
     n_beams: int
     return_home: torch.Tensor  # (B,) bool
+    cost_scale: torch.Tensor  # (B,) float64: the instance's typical step cost (sigma)
 
     @property
     def batch(self) -> int:
@@ -47,17 +67,75 @@ class InstanceTensors:
         return int(self.dist.shape[1])
 
 
-N_STATIC = 6  # x, y, z (normalized), OAR dose, target dose, dose ratio
+@dataclass(frozen=True)
+class Scales:
+    """What a typical step costs on an instance, term by term (objective units)."""
+
+    leg: float  # median distance from a beam node to its nearest neighbour
+    dose: float  # median beam score
+    spread: float  # median spread penalty against the nearest neighbour
+
+    @property
+    def step(self) -> float:
+        """sigma: the unit of every cost the network sees."""
+        return self.leg + self.dose + self.spread
 
 
-def static_features(inst: Instance) -> np.ndarray:
-    xyz = (inst.coords - inst.isocenter) / inst.scale
-    oar = sum(inst.structures[o].weight * inst.dose[o] for o in inst.oars)
-    tgt = inst.dose[inst.target]
-    f = np.stack([xyz[:, 0], xyz[:, 1], xyz[:, 2], oar / (tgt.mean() + 1e-12),
-                  tgt / (tgt.mean() + 1e-12), inst.beam_score], axis=1)
-    f[inst.home, 3:] = 0.0
-    return f.astype(np.float32)
+def instance_scales(inst: Instance) -> Scales:
+    b = inst.beam_nodes
+    d = inst.dist[np.ix_(b, b)].copy()
+    np.fill_diagonal(d, np.inf)
+    score = inst.beam_score[b]
+    return Scales(leg=float(np.median(d.min(axis=1))), dose=float(np.median(score)),
+                  spread=float(np.median(inst.spread[np.ix_(b, b)].max(axis=1))))
+
+
+def _log_ratio(x: np.ndarray | float, ref: float, lim: float) -> np.ndarray:
+    """log(x / ref), clipped to [-lim, lim] (0 where ref is 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.log(np.maximum(np.asarray(x, dtype=float), 1e-300) / ref) if ref > 0 else np.zeros_like(x)
+    return np.clip(np.nan_to_num(r, nan=0.0), -lim, lim)
+
+
+N_NODE = 6  # x, y, z (from the isocenter, / L), log score ratio, score rank, log target-dose ratio
+N_CONTEXT = 7  # log(dose / sigma), log(leg / sigma), log(spread / sigma), K, N / 40, N / M, return
+N_STATIC = N_NODE + N_CONTEXT
+# the bounds of every static feature (coordinates clipped at 10 L: far beyond any CyberKnife set)
+FEATURE_LOW = np.array([-10, -10, -10, -2, 0, -3, -2, -2, -2, 0, 0, 0, 0], dtype=np.float32)
+FEATURE_HIGH = np.array([10, 10, 10, 2, 1, 3, 0, 0, 0, 3, 3, 1, 1], dtype=np.float32)
+
+
+def context_features(inst: Instance, sc: Scales | None = None) -> np.ndarray:
+    """The instance's objective parameters and term scales, each bounded (see the docstring)."""
+    sc = sc or instance_scales(inst)
+    sigma = sc.step
+    return np.array([
+        _log_ratio(sc.dose, sigma, 8.0) / 4.0, _log_ratio(sc.leg, sigma, 8.0) / 4.0,
+        _log_ratio(max(sc.spread, 1e-300), sigma, 8.0) / 4.0,
+        min(np.log1p(inst.spread_K / 0.002) / np.log1p(10.0), 3.0),
+        min(inst.n_beams / 40.0, 3.0), inst.n_beams / (inst.n_nodes - 1), float(inst.return_home),
+    ], dtype=np.float32)
+
+
+def static_features(inst: Instance, sc: Scales | None = None) -> np.ndarray:
+    """(n, N_STATIC) network inputs. Every dose feature is relative to the instance's own median
+    (log ratio, clipped) or a rank, so no dose value reaches the network on its raw scale; the
+    scales themselves enter, bounded, through :func:`context_features`."""
+    from scipy.stats import rankdata
+
+    sc = sc or instance_scales(inst)
+    b = inst.beam_nodes
+    xyz = np.clip((inst.coords - inst.isocenter) / inst.scale, -10.0, 10.0)
+    score = np.zeros(inst.n_nodes)
+    score[b] = _log_ratio(inst.beam_score[b], sc.dose, 5.0) / 2.5
+    rank = np.zeros(inst.n_nodes)
+    rank[b] = (rankdata(inst.beam_score[b]) - 0.5) / b.size
+    tgt_all = inst.dose[inst.target]
+    tgt = np.zeros(inst.n_nodes)
+    tgt[b] = _log_ratio(tgt_all[b], float(np.median(tgt_all[b])), 3.0)
+    node = np.stack([xyz[:, 0], xyz[:, 1], xyz[:, 2], score, rank, tgt], axis=1)
+    ctx = np.broadcast_to(context_features(inst, sc), (inst.n_nodes, N_CONTEXT))
+    return np.concatenate([node, ctx], axis=1).astype(np.float32)
 
 
 def stack_instances(insts: list[Instance]) -> InstanceTensors:
@@ -67,16 +145,19 @@ def stack_instances(insts: list[Instance]) -> InstanceTensors:
         raise ValueError(f"a batch needs one node count and one n_beams, got {sorted(n)}, {sorted(N)}")
     dist = np.stack([np.where(i.allowed | np.eye(i.n_nodes, dtype=bool), i.dist, np.inf)
                      for i in insts])
+    scales = [instance_scales(i) for i in insts]
     return InstanceTensors(
         dist=torch.tensor(dist, dtype=torch.float64),
         score=torch.tensor(np.stack([i.beam_score for i in insts]), dtype=torch.float64),
         spread=torch.tensor(np.stack([i.spread for i in insts]), dtype=torch.float64),
         cos=torch.tensor(np.stack([np.clip(i.directions @ i.directions.T, -1, 1) for i in insts]),
                          dtype=torch.float32),
-        node_feats=torch.tensor(np.stack([static_features(i) for i in insts])),
+        node_feats=torch.tensor(np.stack([static_features(i, s) for i, s in zip(insts, scales,
+                                                                                strict=True)])),
         home=torch.tensor([i.home for i in insts], dtype=torch.long),
         n_beams=insts[0].n_beams,
         return_home=torch.tensor([i.return_home for i in insts], dtype=torch.bool),
+        cost_scale=torch.tensor([s.step for s in scales], dtype=torch.float64),
     )
 
 
@@ -123,10 +204,14 @@ class State:
 class BatchEnv:
     """B same-size instances stepped together; all state is tensors."""
 
-    def __init__(self, data: InstanceTensors, reward_scale: float = 1.0, shaped: bool = True):
+    def __init__(self, data: InstanceTensors, reward_scale: float = 1.0, shaped: bool = True,
+                 normalized: bool = True):
         self.d = data
         self.reward_scale = reward_scale
         self.shaped = shaped
+        # rewards in units of each instance's typical step cost (what the network learns in)
+        self._unit = reward_scale / data.cost_scale if normalized else torch.full_like(
+            data.cost_scale, reward_scale)
         self.reset()
 
     def reset(self) -> None:
@@ -177,7 +262,7 @@ class BatchEnv:
                 r = r + torch.triu(pair, diagonal=1).sum(dim=(1, 2))
             back = self.d.dist[ar, action, self.d.home]
             r = r + torch.where(self.d.return_home, back, torch.zeros_like(back))
-        return -r * self.reward_scale
+        return -r * self._unit
 
 
 class BooEnv:
@@ -186,7 +271,8 @@ class BooEnv:
 
     def __init__(self, instance: Instance, reward_scale: float = 1.0, shaped: bool = True):
         self.instance = instance
-        self._env = BatchEnv(stack_instances([instance]), reward_scale, shaped)
+        # rewards in objective units (their sum is minus the evaluator's total), not normalized
+        self._env = BatchEnv(stack_instances([instance]), reward_scale, shaped, normalized=False)
         self.np_random = np.random.default_rng()
 
     def _obs(self) -> dict:

@@ -1,7 +1,8 @@
 """Q-network: a graph-attention encoder over the complete instance graph and a per-node Q head.
 
-Encoder (paper 3.3, 3.7): node features = static (normalized coordinates, OAR dose, target
-dose, dose ratio) + dynamic flags (selected, current, home), embedded and passed through
+Encoder (paper 3.3, 3.7): node features = static (coordinates from the isocenter in units of L,
+dose features relative to the instance's median, the instance's bounded context; see
+:mod:`ckboo.rl.env`) + dynamic flags (selected, current, home), embedded and passed through
 transformer-style blocks whose multi-head attention over all node pairs carries the edge
 information as an additive bias per head (a learned mix of the scaled distance and the cosine
 of the angle between beam axes). Dense attention on the complete graph: on 2 CPU cores it is
@@ -13,8 +14,10 @@ embedding, mean embedding of the chosen beams, graph mean) and the candidate's s
 (distance from the current node, dose term, spread increment, return leg on the last step,
 steps left); a state-value MLP on the context adds the part shared by all actions (the cost
 of the remaining steps, dueling-style). With ``residual`` the output is
-Q = -reward_scale x (greedy step cost) + V(s) + f(s, a), the last layer of f starting at zero:
-training starts from the greedy policy and only has to learn the look-ahead.
+Q = -reward_scale x (greedy step cost / sigma) + V(s) + f(s, a), the last layer of f starting
+at zero, sigma the instance's typical step cost: training starts from the greedy policy and only
+has to learn the look-ahead, and the bound on f means the same share of a step on every scale.
+No positional encoding anywhere: the network is equivariant to renumbering the nodes.
 Linear layers use Xavier-uniform initialization with gain sqrt(2) (paper 4.3).
 """
 
@@ -38,7 +41,7 @@ class ModelConfig:
     ffn: int = 256
     hidden: tuple[int, int, int] = (128, 64, 32)
     residual: bool = True
-    reward_scale: float = 0.1
+    reward_scale: float = 0.05  # per unit of the instance's typical step cost (sigma)
     correction: float = 0.05  # |f| <= correction (scaled reward units, about one step cost)
 
     def as_dict(self) -> dict:
@@ -86,7 +89,22 @@ class QNetwork(nn.Module):
         if cfg.residual:
             nn.init.zeros_(self.head[-1].weight)
 
-    def forward(self, env: State) -> torch.Tensor:
+    def _head(self, h: torch.Tensor, ctx: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """head([h, ctx, step]) with the first layer split by input: the context's share is
+        computed once per state instead of once per node (the same function, 2x cheaper)."""
+        first = self.head[0]
+        dim = h.shape[-1]
+        w = first.weight
+        z = (F.linear(h, w[:, :dim]) + F.linear(ctx, w[:, dim:dim + ctx.shape[-1]], first.bias)[:, None, :]
+             + F.linear(step, w[:, dim + ctx.shape[-1]:]))
+        return self.head[1:](z).squeeze(-1)
+
+    def edge_bias(self, d) -> torch.Tensor:
+        """(B, heads, n, n) attention bias from the instance's edges (static: a rollout reuses it)."""
+        dist = torch.nan_to_num(d.dist.float(), posinf=2.0).clamp(max=2.0)
+        return self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2)
+
+    def forward(self, env: State, bias: torch.Tensor | None = None) -> torch.Tensor:
         """Q-values (B, n) of the states; -inf on masked actions."""
         d = env.d
         B, n = d.batch, d.n
@@ -98,28 +116,35 @@ class QNetwork(nn.Module):
         x = torch.cat([d.node_feats, env.selected.float()[..., None], cur[..., None],
                        home[..., None]], dim=-1)
         h = self.embed(x)
-        dist = torch.nan_to_num(d.dist.float(), posinf=2.0).clamp(max=2.0)
-        bias = self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2)
+        if bias is None:
+            bias = self.edge_bias(d)
         for blk in self.blocks:
             h = blk(h, bias)
         chosen = (env.selected & (torch.arange(n)[None, :] != d.home[:, None])).float()
         n_chosen = chosen.sum(1, keepdim=True).clamp(min=1.0)
         ctx = torch.cat([h[ar, env.current], (chosen[..., None] * h).sum(1) / n_chosen,
                          h.mean(1)], dim=-1)
-        cost = env.step_costs()
+        # step features in units of the instance's typical step cost, log-compressed: a heavy
+        # tail or a large scale never reaches the network as a raw value far outside training
+        sigma = d.cost_scale[:, None]
+        cost = env.step_costs() / sigma
         finite = torch.isfinite(cost)
+        allowed = ~env.selected & finite  # = env.action_mask(), without computing the costs twice
         last = ((env.t == d.n_beams - 1) & d.return_home).float()[:, None]
-        back = torch.nan_to_num(d.dist[ar, :, d.home], posinf=2.0).float() * last
+        far = 1e3
+
+        def unit(x: torch.Tensor) -> torch.Tensor:
+            return torch.log1p(torch.nan_to_num(x / sigma, posinf=far).clamp(0.0, far)).float()
+
         step = torch.stack([
-            torch.nan_to_num(d.dist[ar, env.current], posinf=2.0).float(), d.score.float(),
-            env.spread_acc.float(), back,
+            unit(d.dist[ar, env.current]), unit(d.score), unit(env.spread_acc),
+            unit(d.dist[ar, :, d.home]) * last,
             ((d.n_beams - env.t).float() / d.n_beams)[:, None].expand(B, n)], dim=-1)
-        z = torch.cat([h, ctx[:, None, :].expand(B, n, ctx.shape[-1]), step], dim=-1)
         steps_left = ((d.n_beams - env.t).float() / d.n_beams)[:, None]
-        f = self.head(z).squeeze(-1)
+        f = self._head(h, ctx, step)
         if self.cfg.residual:  # a bounded correction of the greedy step cost
             f = self.cfg.correction * torch.tanh(f / self.cfg.correction)
         q = f + self.value(torch.cat([ctx, steps_left], dim=-1))
         if self.cfg.residual:
             q = q - self.cfg.reward_scale * torch.where(finite, cost, torch.zeros_like(cost)).float()
-        return q.masked_fill(~env.action_mask(), float("-inf"))
+        return q.masked_fill(~allowed, float("-inf"))

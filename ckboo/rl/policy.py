@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import defaultdict
 
@@ -31,10 +32,11 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
             ) -> list[list[int]]:
     """One trajectory per instance (same size); greedy when tau == 0, Boltzmann otherwise."""
     env = BatchEnv(stack_instances(insts), reward_scale=net.cfg.reward_scale)
+    bias = net.edge_bias(env.d)  # static per instance: computed once per rollout, not per step
     while not env.done:
         if deadline is not None and time.perf_counter() >= deadline:
             raise DecodeTimeout(f"wall limit reached after {env.t} of {env.d.n_beams} steps")
-        q = net(env.state())
+        q = net(env.state(), bias)
         env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
     return [row.tolist() for row in env.sequence]
 
@@ -57,11 +59,13 @@ def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,
 
 def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int,
                   deadline: float | None = None) -> list[list[int]]:
-    """The greedy trajectory plus k - 1 Boltzmann samples, in one batch."""
+    """The greedy trajectory plus k - 1 Boltzmann samples (one batch). Under a wall limit the
+    greedy one comes first and must finish; samples the limit cuts short are dropped."""
     g = torch.Generator().manual_seed(int(seed))
     seqs = rollout(net, [inst], 0.0, deadline=deadline)
     if k > 1:
-        seqs += rollout(net, [inst] * (k - 1), tau, g, deadline=deadline)
+        with contextlib.suppress(DecodeTimeout):
+            seqs += rollout(net, [inst] * (k - 1), tau, g, deadline=deadline)
     return [s for s in seqs if len(set(s)) == len(s)]
 
 

@@ -1,8 +1,9 @@
 """Expert trajectories for DQN from demonstrations (DQfD, Hester et al. 2018).
 
 The expert is the ``ils`` local search stopped by a stall count, not by a clock, so that the
-demonstrations (and a training run) are the same on every machine. ILS at ``max_stall=20``
-takes about 0.1 s on a 100-node instance and lands about 11 % below the heuristic; the agent
+demonstrations are the same on every machine. ILS at ``max_stall=20`` takes about 0.1 s on a
+100-node instance (0.35 s on average over the training family, up to 0.8 s at 300 nodes) and
+lands about 11 % below the heuristic on validation; the agent
 learns from these trajectories through a large-margin loss beside its own TD loss, which
 gives it the look-ahead that epsilon/softmax exploration alone finds too slowly on 2 cores.
 """
@@ -15,14 +16,13 @@ from dataclasses import dataclass
 import torch
 from tqdm import tqdm
 
-from ckboo.generator import training_instance
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 
 
 @dataclass(frozen=True)
 class Demonstration:
-    seed: int  # generator seed of the instance
+    name: str  # the instance's name
     sequence: tuple[int, ...]
     objective: float
 
@@ -35,17 +35,17 @@ def expert_sequence(instance: Instance, max_stall: int) -> list[int]:
     return seq
 
 
-def _one(args: tuple[int, int, float]) -> Demonstration:
-    seed, max_stall, lattice_fraction = args
-    inst = training_instance(seed, lattice_fraction)
+def _one(args: tuple[Instance, int]) -> Demonstration:
+    inst, max_stall = args
     seq = expert_sequence(inst, max_stall)
-    return Demonstration(seed, tuple(int(v) for v in seq), evaluate(inst, seq).total)
+    return Demonstration(inst.name, tuple(int(v) for v in seq), evaluate(inst, seq).total)
 
 
-def make_demonstrations(seeds: list[int], max_stall: int = 20, workers: int = 2,
-                        progress: bool = True, lattice_fraction: float = 0.0) -> list[Demonstration]:
-    """One expert trajectory per training-instance seed, in seed order (deterministic)."""
-    jobs = [(int(s), max_stall, lattice_fraction) for s in seeds]
+def make_demonstrations(instances: list[Instance], max_stall: int = 20, workers: int = 2,
+                        progress: bool = True) -> list[Demonstration]:
+    """One expert trajectory per instance, in order (deterministic: the expert stops on a
+    stall count, and each instance travels to its worker whole)."""
+    jobs = [(inst, max_stall) for inst in instances]
     bar = tqdm(total=len(jobs), desc="demonstrations (ILS)", unit="inst", disable=not progress)
     out: list[Demonstration] = []
     if workers <= 1:

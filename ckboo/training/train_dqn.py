@@ -4,26 +4,37 @@ One file, every hyperparameter below.
     python -m ckboo.training.train_dqn --minutes 30 --seed 0 --out runs/dqn
     python -m ckboo.training.train_dqn --minutes 10 --resume runs/dqn/last.pt --out runs/dqn
 
-1. Demonstrations: ``n_demos`` fresh random instances solved by the ILS expert (stall-limited,
+Instances come from the training family (:mod:`ckboo.family`: 50-300 nodes, N 10-40, dose
+scale x0.1-x10, 1-5 OARs, K 0-0.02, caps down to -15 degrees, offsets, forbidden edges, open and
+closed paths), a quarter of the rounds from the paper's distribution (the validation setting).
+Each round is ``n_envs`` instances of one size, played side by side.
+
+1. Demonstrations: ``n_demos`` fresh family instances solved by the ILS expert (stall-limited,
    so deterministic), stored as n-step transitions (Hester et al. 2018, DQfD).
 2. Pre-training, ``pretrain_updates`` updates on the demonstrations alone: double-DQN TD loss
    plus the large-margin loss max_a [Q(s,a) + margin (a != a_E)] - Q(s, a_E).
-3. Self-play: each round draws ``n_envs`` fresh random instances from the generator (doses
-   from the phantom patients + the paper's augmentation) and plays them side by side as
-   tensors, one forward pass per step for all of them, picking actions by softmax (Boltzmann)
-   over Q / temperature, the temperature annealed geometrically from exploration to
-   exploitation. Transitions go to a prioritized replay (proportional, alpha; importance
-   weights with beta annealed to 1). Every update uses ``batch`` replayed transitions (TD loss
-   weighted by the importance weights) and ``demo_batch`` demonstration transitions (TD +
-   margin loss).
+3. Self-play: each round draws ``n_envs`` fresh instances of one size from the family and
+   plays them side by side as tensors, one forward pass per step for all of them, picking
+   actions by softmax (Boltzmann) over Q / temperature, the temperature annealed
+   geometrically from exploration to exploitation. Transitions go to the round's prioritized
+   replay (proportional, alpha; importance weights with beta annealed to 1); the last
+   ``replay_rounds`` rounds are kept. Every update draws one stored round uniformly and
+   ``batch`` transitions from it by priority (TD loss weighted by the importance weights), and
+   ``demo_batch`` transitions from one demonstration round (TD + margin loss): a batch is one
+   size, so it is one forward pass.
 
-Targets are n-step returns (n = ``n_step`` = 25 = n_beams: Monte-Carlo) bootstrapped with double
-DQN from a target network synchronized every ``target_sync`` updates; Huber loss; Adam, batch 32.
-Every ``eval_every_s`` seconds the greedy policy is scored on the fixed 100 validation instances
-next to random (best, worst, mean of 50), the heuristic and the demonstrator; the checkpoint
-with the best validation mean is kept. At the end the best checkpoint is scored on the test
-set. The budget is wall-clock and includes steps 1-2. Outputs in ``--out``: best.pt, last.pt,
-train_log.csv, summary.json, training.png.
+Targets are n-step returns (n = ``n_step`` = 40 >= every N: Monte-Carlo) bootstrapped with
+double DQN from a target network synchronized every ``target_sync`` updates; Huber loss; Adam,
+batch 32. Every ``eval_every_rounds`` rounds (and after pre-training) the greedy policy is
+scored on the fixed 100 validation instances next to random (best, worst, mean of 50), the
+heuristic and the demonstrator, and on ``family_val_size`` in-family validation draws (their
+own seeds); the checkpoint with the best selection score, the mean ratio to the heuristic over
+both, is kept. Nothing held out (test, generalization suite, patients) is looked at during
+training. The checkpoint records the range of every domain descriptor over the instances it
+trained on (:mod:`ckboo.rl.domain`), which the solvers check. The budget is work (``rounds`` of
+self-play after the ``pretrain_updates``), so the checkpoint does not depend on how fast or busy
+the machine is; ``minutes`` only caps the wall time. Outputs in ``--out``: best.pt,
+last.pt, train_log.csv, summary.json, training.png.
 """
 
 from __future__ import annotations
@@ -31,7 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +51,12 @@ from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers the baselines)
 from ckboo.atomic import write_text_atomic
-from ckboo.generator import instance_set, random_instance, training_instance
+from ckboo.family import FAMILY_VALIDATION_SEED, family_instance, training_round
+from ckboo.generator import instance_set
 from ckboo.harness import SolverSpec, solve_all
 from ckboo.report.figures import plot_training
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
+from ckboo.rl.domain import DomainRecorder
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
@@ -55,7 +68,8 @@ from ckboo.training.demonstrations import make_demonstrations, margin_loss
 @dataclass
 class Args:
     seed: int = 0
-    minutes: float = 25.0  # wall-clock budget of this run
+    rounds: int = 150  # the work budget: self-play rounds (schedules anneal over it); ~30 min here
+    minutes: float = 90.0  # wall-clock cap (safety only: a run stopped by it says so)
     out: str = "runs/dqn"
     resume: str = ""
     # model (dim 64 rather than the paper's 128: 2.2x faster on 2 cores, see the README)
@@ -64,12 +78,12 @@ class Args:
     layers: int = 2
     ffn: int = 128
     residual: bool = True
-    reward_scale: float = 0.1  # the paper's gamma: rewards near zero
-    correction: float = 0.1  # bound of the learned correction to the greedy step cost
+    reward_scale: float = 0.05  # the paper's gamma, per unit of the instance's typical step cost
+    correction: float = 0.1  # bound of the learned correction (about two step costs)
     # learning
     lr: float = 2e-4  # the paper's 4e-4 diverged here in plain DQN within 2 minutes (12.1 -> 48)
     batch: int = 32
-    n_step: int = 25  # = n_beams: Monte-Carlo returns
+    n_step: int = 40  # >= the largest N: Monte-Carlo returns
     target_sync: int = 100  # updates
     updates_per_round: int = 25
     grad_clip: float = 5.0
@@ -77,58 +91,48 @@ class Args:
     tau_start: float = 0.03
     tau_end: float = 0.002
     # replay
-    n_envs: int = 32  # episodes played side by side
-    buffer: int = 50_000
-    instance_slots: int = 512  # instances kept for replayed transitions
+    n_envs: int = 32  # episodes played side by side (one round, one size)
+    replay_rounds: int = 64  # rounds kept for replay (2,048 episodes)
     alpha: float = 0.6
     beta_start: float = 0.4
+    # training distribution
+    p_paper: float = 0.25  # share of rounds from the paper's distribution (the validation setting)
+    lattice_fraction: float = 0.5  # of those: lattice node sets (as the patients have)
     # demonstrations (DQfD): expert ILS trajectories, a large-margin loss on the expert's
     # actions beside the TD loss, and a pre-training phase on them alone (0 demos: plain DQN)
-    n_demos: int = 4000
-    demo_max_stall: int = 20  # ILS stopping rule: ~0.1 s per 100-node instance, deterministic
+    n_demos: int = 1536  # 48 rounds; ILS stall 20 takes 0.35 s per family instance
+    demo_max_stall: int = 20  # ILS stopping rule, deterministic
     demo_batch: int = 32  # demonstration transitions in every update, beside ``batch`` own ones
     margin: float = 0.01  # scaled reward units: about a fifth of one step cost
     margin_weight: float = 1.0
-    pretrain_updates: int = 3000  # the validation mean plateaus after ~2500 (8000 measured)
+    pretrain_updates: int = 1500  # 3000 plateaued at ~2500 at 100 nodes; the family costs 2x per update
     workers: int = 2  # processes for the demonstrations
-    # evaluation
-    eval_every_s: float = 90.0
+    # evaluation (validation only: test, generalization and patients stay held out)
+    eval_every_rounds: int = 10
     val_size: int = 100
-    train_seed_base: int = 10_000_000  # training instances never collide with val/test seeds
-    lattice_fraction: float = 0.5  # share of training instances with lattice node sets (as the
-    # patients have); the rest, like validation and test, quasi-random on the cap
+    family_val_size: int = 48
+    train_seed_base: int = 10_000_000  # training rounds never collide with val/test seeds
 
 
-class InstanceStore:
-    """The tensors of the last ``slots`` training instances, for replayed transitions."""
+class Round:
+    """One played (or demonstrated) round: the instances' tensors and their n-step transitions
+    under a prioritized replay of their own."""
 
-    def __init__(self, slots: int, n: int):
-        self.slots, self.n = slots, n
-        self.dist = torch.zeros(slots, n, n, dtype=torch.float64)
-        self.spread = torch.zeros(slots, n, n, dtype=torch.float64)
-        self.score = torch.zeros(slots, n, dtype=torch.float64)
-        self.cos = torch.zeros(slots, n, n)
-        self.feats: torch.Tensor | None = None
-        self.home = torch.zeros(slots, dtype=torch.long)
-        self.ret = torch.zeros(slots, dtype=torch.bool)
-        self.next = 0
-        self.n_beams = 0
+    def __init__(self, d: InstanceTensors, seq: np.ndarray, rewards: np.ndarray, n_step: int,
+                 alpha: float):
+        self.d = d
+        B, N = seq.shape
+        self.replay = PrioritizedReplay(B * N, {
+            "row": ((), np.int64), "prefix": ((N,), np.int64), "t": ((), np.int64),
+            "action": ((), np.int64), "ret": ((), np.float32), "t_next": ((), np.int64)}, alpha=alpha)
+        for tr in transitions(np.arange(B), seq, rewards, n_step):
+            self.replay.add(**tr)
 
-    def put(self, d: InstanceTensors) -> np.ndarray:
-        idx = (self.next + np.arange(d.batch)) % self.slots
-        self.next = int((self.next + d.batch) % self.slots)
-        if self.feats is None:
-            self.feats = torch.zeros(self.slots, self.n, d.node_feats.shape[-1])
-        t = torch.as_tensor(idx)
-        self.dist[t], self.spread[t], self.score[t], self.cos[t] = d.dist, d.spread, d.score, d.cos
-        self.feats[t], self.home[t], self.ret[t] = d.node_feats, d.home, d.return_home
-        self.n_beams = d.n_beams
-        return idx
-
-    def get(self, idx: np.ndarray) -> InstanceTensors:
-        t = torch.as_tensor(idx)
-        return InstanceTensors(self.dist[t], self.score[t], self.spread[t], self.cos[t],
-                               self.feats[t], self.home[t], self.n_beams, self.ret[t])
+    def tensors(self, rows: np.ndarray) -> InstanceTensors:
+        t = torch.as_tensor(rows)
+        d = self.d
+        return InstanceTensors(d.dist[t], d.score[t], d.spread[t], d.cos[t], d.node_feats[t],
+                               d.home[t], d.n_beams, d.return_home[t], d.cost_scale[t])
 
 
 # the solvers behind the baseline keys of the training summary (Figure 4 colors them so)
@@ -147,30 +151,20 @@ def baselines(val, expert_max_stall: int) -> dict[str, float]:
             "random_mean": float(np.mean([r["mean"] for r in rnd])), "expert": float(np.mean(expert))}
 
 
-TRANSITION_FIELDS = ("slot", "prefix", "t", "action", "ret", "t_next")
-
-
-def transitions(slots: np.ndarray, seq: np.ndarray, rewards: np.ndarray, n_step: int) -> list[dict]:
+def transitions(rows: np.ndarray, seq: np.ndarray, rewards: np.ndarray, n_step: int) -> list[dict]:
     """The n-step transitions of whole episodes (one row of ``seq``/``rewards`` each)."""
     B, N = seq.shape
     out = []
     for t in range(N):
         t_next = min(t + n_step, N)
-        out.append({"slot": slots, "prefix": seq, "t": np.full(B, t), "action": seq[:, t],
+        out.append({"row": rows, "prefix": seq, "t": np.full(B, t), "action": seq[:, t],
                     "ret": rewards[:, t:t_next].sum(axis=1).astype(np.float32),
                     "t_next": np.full(B, t_next)})
     return out
 
 
-def cat_tensors(a: InstanceTensors, b: InstanceTensors) -> InstanceTensors:
-    """Two batches of instance tensors as one (same node count and n_beams)."""
-    return InstanceTensors(**{f.name: a.n_beams if f.name == "n_beams" else
-                              torch.cat([getattr(a, f.name), getattr(b, f.name)])
-                              for f in fields(InstanceTensors)})
-
-
-def cat_batches(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k: np.concatenate([a[k], b[k]]) for k in TRANSITION_FIELDS}
+def ratio_to(objs: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.mean(objs / ref))
 
 
 def train(a: Args) -> dict:
@@ -183,12 +177,17 @@ def train(a: Args) -> dict:
     cfg = ModelConfig(dim=a.dim, heads=a.heads, layers=a.layers, ffn=a.ffn, residual=a.residual,
                       reward_scale=a.reward_scale, correction=a.correction)
     net = QNetwork(cfg)
-    episodes = updates = 0
+    episodes = updates = rounds_played = 0
     log: list[dict] = []
+    domain = DomainRecorder()
     if a.resume:
         net, meta = load_checkpoint(a.resume)
         cfg = net.cfg
         episodes, updates, log = meta.get("episodes", 0), meta.get("updates", 0), meta.get("log", [])
+        rounds_played = meta.get("rounds", 0)
+        for k, (lo, hi) in meta.get("domain", {}).items():
+            domain.lo[k], domain.hi[k] = lo, hi
+        domain.count = int(meta.get("domain_count", 0))
     net.train()
     target = QNetwork(cfg)
     target.load_state_dict(net.state_dict())
@@ -196,60 +195,51 @@ def train(a: Args) -> dict:
     t0 = time.perf_counter()
     budget = a.minutes * 60.0
     val = list(instance_set("validation", size=a.val_size))
+    fam_val = [family_instance(FAMILY_VALIDATION_SEED + k, name=f"family-val-{k:03d}")
+               for k in range(a.family_val_size)]
     base = baselines(val, a.demo_max_stall)
-    probe = random_instance(a.train_seed_base)
-    n, N = probe.n_nodes, probe.n_beams
-    store = InstanceStore(a.instance_slots, n)
-    replay = PrioritizedReplay(a.buffer, {
-        "slot": ((), np.int64), "prefix": ((N,), np.int64), "t": ((), np.int64),
-        "action": ((), np.int64), "ret": ((), np.float32), "t_next": ((), np.int64)}, alpha=a.alpha)
-    # ---- demonstrations: expert trajectories on their own instances (seeds apart from episodes) ----
-    demo_seeds = [a.train_seed_base + a.seed * 1_000_000 + 900_000 + k for k in range(a.n_demos)]
-    demos = (make_demonstrations(demo_seeds, a.demo_max_stall, a.workers,
-                                 lattice_fraction=a.lattice_fraction) if a.n_demos else [])
-    demo_store = InstanceStore(max(1, a.n_demos), n)
-    demo_rows: list[dict] = []
-    for s0 in range(0, len(demos), a.n_envs):
-        chunk = demos[s0:s0 + a.n_envs]
-        d = stack_instances([training_instance(x.seed, a.lattice_fraction) for x in chunk])
-        slots = demo_store.put(d)
+    heur_ref = np.array([s.objective for s in solve_all(val + fam_val, [SolverSpec("heuristic")])
+                         .solutions("heuristic")])
+
+    def round_instances(k: int) -> list:
+        insts = training_round(a.train_seed_base + a.seed * 1_000_000 + k, a.n_envs, p_paper=a.p_paper,
+                               lattice_fraction=a.lattice_fraction)
+        for inst in insts:
+            domain.add(inst)
+        return insts
+
+    def play_back(insts: list, seqs: np.ndarray) -> Round:
+        d = stack_instances(insts)
         env = BatchEnv(d, reward_scale=a.reward_scale)
-        seq = torch.tensor([x.sequence for x in chunk])
-        r = torch.stack([env.step(seq[:, t]) for t in range(N)], dim=1)
-        demo_rows += transitions(slots, seq.numpy(), r.numpy(), a.n_step)
-    demo_data = ({k: np.concatenate([row[k] for row in demo_rows]) for k in TRANSITION_FIELDS}
-                 if demo_rows else {})
-    n_demo_tr = len(demo_data["t"]) if demo_rows else 0
-    demo_mean = float(np.mean([x.objective for x in demos])) if demos else float("nan")
-    best = min([r["val_mean"] for r in log], default=float("inf"))
-    last_eval = -1e9
-    bar = tqdm(total=int(budget), desc="training", unit="s")
+        r = torch.stack([env.step(torch.as_tensor(seqs[:, t])) for t in range(d.n_beams)], dim=1)
+        return Round(d, seqs, r.numpy(), a.n_step, a.alpha)
+
+    # ---- demonstrations: expert trajectories on their own rounds (seeds apart from episodes) ----
+    demo_rounds: list[Round] = []
+    demo_objs: list[float] = []
+    if a.n_demos and not a.resume:
+        chunks = [round_instances(900_000 + k) for k in range(max(1, a.n_demos // a.n_envs))]
+        demos = make_demonstrations([i for c in chunks for i in c], a.demo_max_stall, a.workers)
+        demo_objs = [x.objective for x in demos]
+        for k, c in enumerate(chunks):
+            part = demos[k * a.n_envs:(k + 1) * a.n_envs]
+            demo_rounds.append(play_back(c, np.array([x.sequence for x in part])))
+    own: list[Round] = []
+    best = min([r.get("score", r["val_mean"]) for r in log], default=float("inf"))
+    bar = tqdm(total=a.rounds, initial=rounds_played, desc="self-play", unit="round")
     loss_val = float("nan")
-    pretrain_left = a.pretrain_updates if (demos and not a.resume) else 0
+    pretrain_left = a.pretrain_updates if (demo_rounds and not a.resume) else 0
 
-    def evaluate_now() -> float:
+    def evaluate_now() -> tuple[float, float]:
+        """(validation mean objective, selection score: mean ratio to the heuristic)."""
         net.eval()
-        v = float(objective_of(val, greedy_decode(net, val)).mean())
+        objs = objective_of(val + fam_val, greedy_decode(net, val + fam_val))
         net.train()
-        return v
+        return float(objs[:len(val)].mean()), ratio_to(objs, heur_ref)
 
-    def learn(beta: float, own: bool) -> float:
-        """One update: TD on own (PER) transitions and on demonstrations, margin on the latter."""
-        nonlocal updates
-        parts: list[tuple[InstanceTensors, dict]] = []
-        idx = w = None
-        if own:
-            idx, b, w = replay.sample(rng, a.batch, beta)
-            parts.append((store.get(b["slot"]), b))
-        if n_demo_tr:
-            k = rng.integers(0, n_demo_tr, a.demo_batch)
-            parts.append((demo_store.get(demo_data["slot"][k]), {f: v[k] for f, v in demo_data.items()}))
-        d_b, b = parts[0]
-        for d2, b2 in parts[1:]:
-            d_b, b = cat_tensors(d_b, d2), cat_batches(b, b2)
-        weights = torch.ones(len(b["t"]))
-        if own:
-            weights[:a.batch] = torch.as_tensor(w)
+    def td_loss(rnd: Round, b: dict, weights: torch.Tensor, demo: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        d_b = rnd.tensors(b["row"])
+        N = d_b.n_beams
         prefix = torch.as_tensor(b["prefix"])
         q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"])))
         act = torch.as_tensor(b["action"])
@@ -261,82 +251,105 @@ def train(a: Args) -> dict:
             a2 = net(s2).argmax(1)
             q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
             y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
-        td = q - y
         loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
-        if n_demo_tr:
-            m = len(b["t"]) - a.demo_batch
-            loss = loss + a.margin_weight * margin_loss(q_all[m:], act[m:], a.margin).mean()
+        if demo:
+            loss = loss + a.margin_weight * margin_loss(q_all, act, a.margin).mean()
+        return loss, (q - y).detach()
+
+    def learn(beta: float, use_own: bool) -> float:
+        """One update: TD on one own round's transitions (PER) and on one demonstration round's,
+        the margin loss on the latter."""
+        nonlocal updates
+        loss = torch.zeros(())
+        if use_own:
+            rnd = own[int(rng.integers(len(own)))]
+            idx, b, w = rnd.replay.sample(rng, a.batch, beta)
+            part, td = td_loss(rnd, b, torch.as_tensor(w), demo=False)
+            loss = loss + part
+        if demo_rounds:
+            drnd = demo_rounds[int(rng.integers(len(demo_rounds)))]
+            k = rng.integers(0, drnd.replay.size, a.demo_batch)
+            part, _ = td_loss(drnd, {f: v[k] for f, v in drnd.replay.data.items()},
+                              torch.ones(a.demo_batch), demo=True)
+            loss = loss + part
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), a.grad_clip)
         opt.step()
-        if own:
-            replay.update_priorities(idx, td[:a.batch].detach().numpy())
+        if use_own:
+            rnd.replay.update_priorities(idx, td.numpy())
         updates += 1
         if updates % a.target_sync == 0:
             target.load_state_dict(net.state_dict())
         return float(loss.detach())
 
+    def extra() -> dict:
+        return {"episodes": episodes, "updates": updates, "rounds": rounds_played, "log": log,
+                "args": asdict(a), "baselines": base, "domain": domain.ranges(),
+                "domain_count": domain.count}
+
+    evaluated_at = None
+    stopped_by = "rounds"
     while True:
         elapsed = time.perf_counter() - t0
-        progress = min(1.0, elapsed / budget)
-        if elapsed - last_eval >= a.eval_every_s or progress >= 1.0:
-            last_eval = elapsed
-            v = evaluate_now()
+        progress = min(1.0, rounds_played / max(1, a.rounds))
+        finished = rounds_played >= a.rounds or elapsed >= budget
+        due = pretrain_left <= 0 and (rounds_played % a.eval_every_rounds == 0 or finished)
+        if due and evaluated_at != rounds_played:
+            evaluated_at = rounds_played
+            v, score = evaluate_now()
             log.append({"time_s": round(elapsed, 1), "episodes": episodes, "updates": updates,
-                        "val_mean": v, "loss": loss_val,
-                        "phase": "pretrain" if pretrain_left > 0 else "self-play"})
-            extra = {"episodes": episodes, "updates": updates, "log": log, "args": asdict(a),
-                     "baselines": base}
-            if v < best:
-                best = v
-                save_checkpoint(out / "best.pt", net, val_mean=v, **extra)
-            save_checkpoint(out / "last.pt", net, val_mean=v, **extra)
-            bar.set_postfix(episodes=episodes, val=f"{v:.3f}", best=f"{best:.3f}",
+                        "val_mean": v, "score": score, "loss": loss_val, "phase": "self-play"})
+            if score < best:
+                best = score
+                save_checkpoint(out / "best.pt", net, val_mean=v, score=score, **extra())
+            save_checkpoint(out / "last.pt", net, val_mean=v, score=score, **extra())
+            bar.set_postfix(episodes=episodes, val=f"{v:.3f}", ratio=f"{score:.4f}",
                             heuristic=f"{base['heuristic']:.3f}")
-            if progress >= 1.0:
-                break
+        if finished:
+            stopped_by = "rounds" if rounds_played >= a.rounds else "wall-clock cap"
+            break
         beta = a.beta_start + (1.0 - a.beta_start) * progress
         if pretrain_left > 0:  # ---- pre-training on the demonstrations alone ----
-            for _ in range(min(pretrain_left, a.updates_per_round)):
-                loss_val = learn(beta, own=False)
-            pretrain_left -= a.updates_per_round
+            with tqdm(total=pretrain_left, desc="pre-training", unit="update", leave=False) as pbar:
+                for _ in range(pretrain_left):
+                    loss_val = learn(beta, use_own=False)
+                    pbar.update()
+            pretrain_left = 0
         else:
             # ---- play a round of episodes side by side ----
             tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
-            seeds = a.train_seed_base + a.seed * 1_000_000 + episodes + np.arange(a.n_envs)
-            d = stack_instances([training_instance(int(s), a.lattice_fraction) for s in seeds])
-            slots = store.put(d)
+            insts = round_instances(rounds_played)
+            d = stack_instances(insts)
             env = BatchEnv(d, reward_scale=a.reward_scale)
-            rewards = torch.zeros(a.n_envs, N, dtype=torch.float64)
+            rewards = torch.zeros(a.n_envs, d.n_beams, dtype=torch.float64)
             with torch.no_grad():
                 while not env.done:
                     t = env.t
                     act = softmax_actions(net(env.state()), tau, g)
                     rewards[:, t] = env.step(act)
             episodes += a.n_envs
-            for row in transitions(slots, env.sequence.numpy(), rewards.numpy(), a.n_step):
-                replay.add(**row)
+            rounds_played += 1
+            bar.update()
+            own.append(Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha))
+            if len(own) > a.replay_rounds:
+                own.pop(0)
             # ---- learn ----
             for _ in range(a.updates_per_round):
-                loss_val = learn(beta, own=True)
-        bar.n = int(min(budget, time.perf_counter() - t0))
-        bar.refresh()
+                loss_val = learn(beta, use_own=True)
     bar.close()
-    # ---- final: best checkpoint on the test set ----
-    best_net, meta = load_checkpoint(out / "best.pt")
-    test = list(instance_set("test", size=a.val_size))
-    test_dqn = float(objective_of(test, greedy_decode(best_net, test)).mean())
-    test_base = baselines(test, a.demo_max_stall)
-    summary = {"best_val_mean": meta["val_mean"], "best_episodes": meta["episodes"],
-               "episodes": episodes, "updates": updates, "minutes": a.minutes,
-               "demonstrations": len(demos), "demonstration_mean": demo_mean,
-               "validation_baselines": base, "test_dqn_mean": test_dqn, "test_baselines": test_base,
-               "args": asdict(a), "torch": torch.__version__}
+    _, meta = load_checkpoint(out / "best.pt")
+    summary = {"best_val_mean": meta["val_mean"], "best_score": meta["score"],
+               "best_episodes": meta["episodes"], "episodes": episodes, "updates": updates,
+               "rounds": rounds_played, "stopped_by": stopped_by,
+               "minutes": round((time.perf_counter() - t0) / 60.0, 2), "demonstrations": len(demo_objs),
+               "demonstration_mean": float(np.mean(demo_objs)) if demo_objs else float("nan"),
+               "validation_baselines": base, "domain": domain.ranges(), "args": asdict(a),
+               "torch": torch.__version__}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    lines = ["time_s,episodes,updates,val_mean,loss,phase"] + [
-        f"{r['time_s']},{r['episodes']},{r['updates']},{r['val_mean']:.6f},{r['loss']:.6g},"
-        f"{r.get('phase', 'self-play')}" for r in log]
+    lines = ["time_s,episodes,updates,val_mean,score,loss,phase"] + [
+        f"{r['time_s']},{r['episodes']},{r['updates']},{r['val_mean']:.6f},"
+        f"{r.get('score', float('nan')):.6f},{r['loss']:.6g},{r.get('phase', 'self-play')}" for r in log]
     write_text_atomic(out / "train_log.csv", "\n".join(lines) + "\n")
     plot_training(log, base, out / "training.png")
     return summary
@@ -353,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument(f"--{k.replace('_', '-')}", type=kind, default=v)
     a = Args(**vars(p.parse_args(argv)))
     s = train(a)
-    print(json.dumps({k: s[k] for k in ("best_val_mean", "test_dqn_mean", "episodes")}, indent=2))
+    print(json.dumps({k: s[k] for k in ("best_val_mean", "best_score", "episodes")}, indent=2))
     print(f"validation heuristic {s['validation_baselines']['heuristic']:.4f}, "
           f"random best {s['validation_baselines']['random_best']:.4f}")
     return 0

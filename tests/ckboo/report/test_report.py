@@ -138,3 +138,18 @@ def test_cleanup_deletes_only_files_this_suite_wrote(tmp_path):
     assert not (out / "old.png").exists()
     assert (out / "edited.png").exists() and "left alone" in warnings[0]
     assert (tmp_path / "outside.txt").exists()
+
+
+def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
+    df = pd.DataFrame([
+        {"instance": "p1", "method": "dqn", "extras": json.dumps({"warnings": ["spread_K = 0.2 outside"]})},
+        {"instance": "p1", "method": "heuristic", "extras": "{}"},
+    ])
+    assert report.warnings_md(df) == ["- p1 / `dqn`: spread_K = 0.2 outside"]
+    assert report.warnings_md(df.iloc[1:])[0].startswith("No solver warned")
+    csv = tmp_path / "generalization.csv"
+    pd.DataFrame([{"set": "M-300", "method": "dqn", "n_instances": 50, "mean_objective": 10.5,
+                   "mean_gap": 0.04}]).to_csv(csv, index=False)
+    md = report.generalization_md(csv)
+    assert "| M-300 | 50 | 10.500 (+4.0 %) |" in md
+    assert report.generalization_md(tmp_path / "none.csv")[0].startswith("Not run")

@@ -126,19 +126,21 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
-def test_tiny_training_run_learns_and_checkpoints(tmp_path):
+def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path):
     from ckboo.training.train_dqn import Args, train
 
-    s = train(Args(minutes=0.4, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=8,
-                   updates_per_round=10, eval_every_s=5.0, val_size=5, buffer=2000,
-                   instance_slots=64, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1))
+    s = train(Args(rounds=3, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=4,
+                   updates_per_round=5, eval_every_rounds=2, val_size=4, family_val_size=3,
+                   replay_rounds=4, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1))
     assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
-    assert s["episodes"] > 0 and s["updates"] > 0
+    assert s["episodes"] == 12 and s["rounds"] == 3 and s["stopped_by"] == "rounds"
     for f in ("best.pt", "last.pt", "train_log.csv", "summary.json", "training.png"):
         assert (tmp_path / f).exists()
     log = (tmp_path / "train_log.csv").read_text().splitlines()
-    assert len(log) >= 3 and np.isfinite([float(r.split(",")[4]) for r in log[2:]]).all()
-    load_checkpoint(tmp_path / "best.pt")
+    assert len(log) >= 3 and np.isfinite([float(r.split(",")[4]) for r in log[1:]]).all()
+    _, meta = load_checkpoint(tmp_path / "best.pt")
+    # the domain covers every instance trained on (8 demonstrations + 12 episodes)
+    assert meta["domain_count"] >= 8 and meta["domain"]["nodes"][0] <= meta["domain"]["nodes"][1]
 
 
 def test_td_updates_decrease_the_loss_on_a_fixed_batch():
@@ -181,12 +183,11 @@ def test_demonstrations_are_deterministic_and_evaluated():
     from ckboo.objective import evaluate
     from ckboo.training.demonstrations import make_demonstrations
 
-    cfg_seeds = [5, 6, 7]
-    a = make_demonstrations(cfg_seeds, max_stall=3, workers=1, progress=False)
-    b = make_demonstrations(cfg_seeds, max_stall=3, workers=2, progress=False)
-    assert a == b and [d.seed for d in a] == cfg_seeds
-    for d in a:
-        inst = random_instance(d.seed)
+    insts = [random_instance(s) for s in (5, 6, 7)]
+    a = make_demonstrations(insts, max_stall=3, workers=1, progress=False)
+    b = make_demonstrations(insts, max_stall=3, workers=2, progress=False)
+    assert a == b and [d.name for d in a] == [i.name for i in insts]
+    for d, inst in zip(a, insts, strict=True):
         assert evaluate(inst, list(d.sequence)).total == d.objective
         heur = make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).objective
         assert d.objective < heur  # the expert is worth imitating

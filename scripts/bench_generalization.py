@@ -1,0 +1,252 @@
+"""Generalization benchmark of the learned solvers (issue 12's targets; figures in the note).
+
+    python scripts/bench_generalization.py [--workers 1] [--checkpoint solvers/checkpoints/dqn.pt]
+        [--parts families,ksweep,budget,threads]
+
+``families``: every method at its default work budget on each held-out family of
+``instances/generalization/`` (50 instances each), on validation, test and each patient; per set
+the mean objective, the mean gap to the best known, the share of instances where the method beats
+the heuristic and how many rows carry a training-domain warning. Best known per instance = the
+best of the folder's ``best_known.csv`` (``scripts/best_known.py``: ILS with stall 1,000, plus
+CP-SAT where the exact benchmark found better) and every row of this benchmark.
+-> ``results/bench/generalization.csv`` and ``generalization.png``.
+
+``ksweep``: the validation node sets with K in {0, 0.001, 0.002, 0.005, 0.01, 0.02}: dqn vs the
+heuristic. -> ``results/bench/k_sweep.csv``.
+
+``budget``: dqn-search against heuristic-ls, both at a 0.2 s total wall-clock budget (a timing
+study, so the one place a wall clock decides), on validation and every family; dqn-search's
+rollout count k (1, 2, 4 or 8) is chosen on validation.
+-> ``results/bench/budget_0.2s.csv``.
+
+``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
+one busy-loop process beside it, at the solver's one thread and at torch's default.
+-> ``results/bench/dqn_threads.csv``.
+
+Jobs go through the one runner with a job store under ``results/bench/generalization/jobs``
+(not in git), so a rerun computes only what changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+import solvers  # noqa: F401
+from ckboo.atomic import write_text_atomic
+from ckboo.executors import make_executor
+from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
+from ckboo.jobstore import JobStore
+from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
+from ckboo.stop import Stop
+from solvers.dqn import DEFAULT_CHECKPOINT
+
+METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "ils", "random")
+K_VALUES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02)
+BENCH = RESULTS_DIR / "bench"
+
+
+def sets() -> dict[str, list[Path]]:
+    out = {"validation": sorted((INSTANCES_DIR / "validation").glob("*.json")),
+           "test": sorted((INSTANCES_DIR / "test").glob("*.json"))}
+    out.update({p.stem: [p] for p in sorted((INSTANCES_DIR / "patients").glob("*.json"))})
+    for d in sorted(p for p in (INSTANCES_DIR / "generalization").iterdir() if p.is_dir()):
+        out[d.name] = sorted(d.glob("*.json"))
+    return out
+
+
+def best_known_file(files: list[Path]) -> dict[str, float]:
+    f = files[0].parent / "best_known.csv"
+    if not f.is_file():
+        return {}
+    df = pd.read_csv(f)
+    return dict(zip(df["instance"], df["objective"], strict=True))
+
+
+def specs(ckpt: str, stop: Stop | None = None, methods=METHODS) -> list[SolverSpec]:
+    return [SolverSpec(m, params={"checkpoint": ckpt} if m.startswith("dqn") else {},
+                       stops=(stop,) if stop else ()) for m in methods]
+
+
+def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc: str) -> pd.DataFrame:
+    jobs = make_jobs(items, sp, [0], wall_cap_s=600.0)
+    res = run(jobs, make_executor(workers), store=JobStore(BENCH / "generalization"), desc=desc)
+    rows = []
+    for job, out in res.pairs():
+        s = out.solution
+        warned = bool(s is not None and s.extras.get("warnings"))
+        rows.append({"instance": job.instance.name, "method": job.method,
+                     "objective": s.objective if s is not None and s.objective is not None else np.nan,
+                     "time_s": out.exec_time_s, "warned": warned})
+    return pd.DataFrame(rows)
+
+
+def families_part(ckpt: str, workers: int, methods=METHODS) -> pd.DataFrame | None:
+    out = []
+    for name, files in sets().items():
+        df = solve(load_all(files), specs(ckpt, methods=methods), workers, name)
+        if tuple(methods) != METHODS:  # a partial run fills the job store only
+            continue
+        best = best_known_file(files)
+        ref = df.groupby("instance")["objective"].min()
+        ref = pd.Series({k: min(v, best.get(k, np.inf)) for k, v in ref.items()})
+        heur = df[df["method"] == "heuristic"].set_index("instance")["objective"]
+        for m in METHODS:
+            part = df[df["method"] == m].set_index("instance")
+            gap = part["objective"] / ref[part.index] - 1.0
+            out.append({"set": name, "method": m, "n_instances": len(part),
+                        "mean_objective": part["objective"].mean(), "mean_gap": gap.mean(),
+                        "max_gap": gap.max(),
+                        "beats_heuristic": float((part["objective"] < heur[part.index] - 1e-9).mean()),
+                        "warned": int(part["warned"].sum()), "mean_time_s": part["time_s"].mean(),
+                        "best_known_mean": ref[part.index].mean(),
+                        "best_known_source": "best_known.csv + this table" if best else "this table"})
+        row = {r["method"]: r for r in out if r["set"] == name}
+        print(f"{name:<16} " + "  ".join(
+            f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in METHODS))
+    g = pd.DataFrame(out)
+    write_text_atomic(BENCH / "generalization.csv", g.to_csv(index=False, float_format="%.6g"))
+    plot(g, BENCH / "generalization.png")
+    return g
+
+
+def plot(g: pd.DataFrame, path: Path) -> None:
+    from ckboo.report.figures import method_color, plt, save_figure
+
+    names = list(dict.fromkeys(g["set"]))
+    fig, ax = plt.subplots(figsize=(13, 4.8))
+    w = 0.8 / len(METHODS)
+    for k, m in enumerate(METHODS):
+        part = g[g["method"] == m].set_index("set").reindex(names)
+        ax.bar(np.arange(len(names)) + (k - len(METHODS) / 2 + 0.5) * w, 100 * part["mean_gap"], w,
+               label=m, color=method_color(m))
+    ax.axhline(5.0, color="k", lw=0.8, ls=":", label="5 % target (dqn)")
+    ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right")
+    ax.set_ylabel("mean gap to best known (%)")
+    ax.set_yscale("symlog", linthresh=10)
+    ax.legend(ncol=4, fontsize=8)
+    ax.set_title("Held-out families, validation, test and patients (default work budgets)")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+
+
+def ksweep_part(ckpt: str, workers: int) -> pd.DataFrame:
+    base = load_all(sorted((INSTANCES_DIR / "validation").glob("*.json")))
+    rows = []
+    for K in K_VALUES:
+        items = [LoadedInstance(it.path, it.instance.with_changes(spread_K=K,
+                                                                  name=f"{it.instance.name}-K{K}"))
+                 for it in base]
+        df = solve(items, specs(ckpt, methods=("dqn", "heuristic")), workers, f"K = {K}")
+        piv = df.pivot(index="instance", columns="method", values="objective")
+        rows.append({"K": K, "dqn": piv["dqn"].mean(), "heuristic": piv["heuristic"].mean(),
+                     "dqn_wins": int((piv["dqn"] < piv["heuristic"] - 1e-9).sum()), "n": len(piv),
+                     "dqn_warned": int(df[df["method"] == "dqn"]["warned"].sum())})
+        print(f"K = {K:<6} dqn {rows[-1]['dqn']:.4f}  heuristic {rows[-1]['heuristic']:.4f}  "
+              f"dqn wins {rows[-1]['dqn_wins']}/{len(piv)}")
+    k = pd.DataFrame(rows)
+    write_text_atomic(BENCH / "k_sweep.csv", k.to_csv(index=False, float_format="%.6g"))
+    return k
+
+
+def budget_part(ckpt: str, ks=(1, 2, 4, 8)) -> pd.DataFrame:
+    """Serial on purpose: a wall-clock budget is only meaningful on an otherwise idle machine.
+    dqn-search's rollout count k is chosen on validation (the mean at 0.2 s) among ``ks``,
+    then used on every family."""
+    stop = Stop(time_limit_s=0.2)
+    val = load_all(sets()["validation"])
+    by_k = {}
+    for k in ks:
+        df = solve(val, [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k}, stops=(stop,))],
+                   1, f"0.2 s: validation, k = {k}")
+        by_k[k] = df["objective"].mean()
+        print(f"0.2 s validation dqn-search k = {k}: {by_k[k]:.4f}")
+    k_best = min(by_k, key=by_k.get)
+    rows = []
+    for name, files in sets().items():
+        if name.startswith("patient") or name == "test":
+            continue
+        sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k_best}, stops=(stop,)),
+              SolverSpec("heuristic-ls", stops=(stop,))]
+        df = solve(load_all(files), sp, 1, f"0.2 s: {name}")
+        piv = df.pivot(index="instance", columns="method", values="objective")
+        rows.append({"set": name, "k": k_best, "dqn-search": piv["dqn-search"].mean(),
+                     "heuristic-ls": piv["heuristic-ls"].mean(),
+                     "dqn_search_wins": int((piv["dqn-search"] < piv["heuristic-ls"] - 1e-9).sum()),
+                     "n": len(piv), "dqn_search_unsolved": int(piv["dqn-search"].isna().sum())})
+        print(f"0.2 s {name:<16} dqn-search (k = {k_best}) {rows[-1]['dqn-search']:.4f}  heuristic-ls "
+              f"{rows[-1]['heuristic-ls']:.4f}  wins {rows[-1]['dqn_search_wins']}/{len(piv)}")
+    b = pd.DataFrame(rows)
+    write_text_atomic(BENCH / "budget_0.2s.csv", b.to_csv(index=False, float_format="%.6g"))
+    return b
+
+
+def threads_part(ckpt: str) -> pd.DataFrame:
+    import torch
+
+    from ckboo.instance import load_instance
+    from ckboo.rl.policy import greedy_decode
+    from ckboo.threads import torch_threads
+    from solvers.dqn import INFERENCE_THREADS, _network
+
+    net = _network(ckpt)
+    insts = [load_instance(p) for p in sorted((INSTANCES_DIR / "validation").glob("*.json"))[:20]]
+    default = torch.get_num_threads()
+
+    def median_time(threads: int) -> float:
+        with torch_threads(threads):
+            greedy_decode(net, insts[:1])  # warm-up
+            ts = []
+            for inst in insts:
+                t0 = time.perf_counter()
+                greedy_decode(net, [inst])
+                ts.append(time.perf_counter() - t0)
+        return float(np.median(ts))
+
+    rows = []
+    for load in ("idle", "one busy-loop process"):
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
+        try:
+            time.sleep(0.5 if hog else 0.0)
+            for threads in sorted({INFERENCE_THREADS, default}):
+                rows.append({"load": load, "torch_threads": threads, "median_s": median_time(threads)})
+                print(f"greedy inference, {load}, {threads} thread(s): median {rows[-1]['median_s']:.4f} s")
+        finally:
+            if hog:
+                hog.kill()
+                hog.wait()
+    t = pd.DataFrame(rows)
+    write_text_atomic(BENCH / "dqn_threads.csv", t.to_csv(index=False, float_format="%.6g"))
+    return t
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--parts", default="families,ksweep,budget,threads")
+    p.add_argument("--methods", default=",".join(METHODS),
+                   help="families part only: run a subset (fills the job store, writes no table)")
+    a = p.parse_args()
+    parts = [x.strip() for x in a.parts.split(",") if x.strip()]
+    unknown = set(parts) - {"families", "ksweep", "budget", "threads"}
+    if unknown:
+        raise SystemExit(f"bench_generalization: unknown part(s) {sorted(unknown)}")
+    if "threads" in parts:
+        threads_part(a.checkpoint)
+    if "families" in parts:
+        families_part(a.checkpoint, a.workers, tuple(m for m in a.methods.split(",") if m))
+    if "ksweep" in parts:
+        ksweep_part(a.checkpoint, a.workers)
+    if "budget" in parts:
+        budget_part(a.checkpoint)
+
+
+if __name__ == "__main__":
+    main()
