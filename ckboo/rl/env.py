@@ -30,7 +30,7 @@ What the network sees (:func:`static_features`), and the invariances that follow
   return_home; steps left enter the head. How to use them is **learned**.
 
 :class:`BatchEnv` steps many same-size instances at once for training and greedy decoding;
-:class:`BooEnv` is one instance; the Gymnasium environment (:mod:`ckboo.rl.gym_env`) wraps it.
+the Gymnasium environment (:mod:`ckboo.rl.gym_env`) steps one instance through it.
 """
 
 from __future__ import annotations
@@ -263,34 +263,3 @@ class BatchEnv:
             back = self.d.dist[ar, action, self.d.home]
             r = r + torch.where(self.d.return_home, back, torch.zeros_like(back))
         return -r * self._unit
-
-
-class BooEnv:
-    """Gymnasium-style interface on one instance: ``reset(seed) -> obs, info``,
-    ``step(a) -> obs, reward, terminated, truncated, info``; ``info['action_mask']``."""
-
-    def __init__(self, instance: Instance, reward_scale: float = 1.0, shaped: bool = True):
-        self.instance = instance
-        # rewards in objective units (their sum is minus the evaluator's total), not normalized
-        self._env = BatchEnv(stack_instances([instance]), reward_scale, shaped, normalized=False)
-        self.np_random = np.random.default_rng()
-
-    def _obs(self) -> dict:
-        return {"sequence": self._env.sequence[0, :self._env.t].tolist(),
-                "current": int(self._env.current[0])}
-
-    def _info(self) -> dict:
-        return {"action_mask": self._env.action_mask()[0].numpy()}
-
-    def reset(self, seed: int | None = None) -> tuple[dict, dict]:
-        if seed is not None:
-            self.np_random = np.random.default_rng(seed)
-        self._env.reset()
-        return self._obs(), self._info()
-
-    def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
-        r = float(self._env.step(torch.tensor([int(action)]))[0])
-        return self._obs(), r, self._env.done, False, self._info()
-
-    def sample_action(self) -> int:
-        return int(self.np_random.choice(np.flatnonzero(self._info()["action_mask"])))

@@ -9,7 +9,7 @@ from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from ckboo.rl.env import BatchEnv, BooEnv, State, stack_instances
+from ckboo.rl.env import BatchEnv, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, sample_decode
 from ckboo.rl.replay import PrioritizedReplay, SumTree
@@ -18,19 +18,19 @@ from ckboo.stop import Stop
 SMALL = ModelConfig(dim=16, heads=2, layers=1, ffn=32)
 
 
-@pytest.mark.parametrize("shaped", [True, False])
 @pytest.mark.parametrize("ret", [True, False])
-def test_episode_return_is_minus_the_evaluator_total(shaped, ret):
+def test_episode_return_is_minus_the_evaluator_total(ret):
+    from ckboo.rl.gym_env import BeamOrientationEnv
+
     inst = random_instance(3, GeneratorConfig(n_beam_nodes=30, n_beams=8, return_home=ret))
-    env = BooEnv(inst, reward_scale=1.0, shaped=shaped)
+    env = BeamOrientationEnv(inst)
     obs, info = env.reset(seed=1)
     total, done = 0.0, False
     while not done:
-        a = env.sample_action()
-        assert info["action_mask"][a]
+        a = int(env.np_random.choice(np.flatnonzero(info["action_mask"])))
         obs, r, done, _, info = env.step(a)
         total += r
-    assert total == pytest.approx(-evaluate(inst, obs["sequence"]).total, rel=1e-12)
+    assert total == pytest.approx(-evaluate(inst, env.sequence).total, rel=1e-12)
 
 
 def test_shaped_and_unshaped_returns_are_equal_for_every_trajectory():
