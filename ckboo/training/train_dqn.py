@@ -1,8 +1,11 @@
 """Train the DQN agent (paper Algorithm 1, sections 4.2-4.3), from demonstrations (DQfD).
 One file, every hyperparameter below.
 
-    python -m ckboo.training.train_dqn --minutes 30 --seed 0 --out runs/dqn
-    python -m ckboo.training.train_dqn --minutes 10 --resume runs/dqn/last.pt --out runs/dqn
+    python -m ckboo.training.train_dqn --seed 0 --out runs/dqn            # 150 rounds, ~30-50 min
+    python -m ckboo.training.train_dqn --rounds 300 --resume runs/dqn/last.pt --out runs/dqn
+
+(``--resume`` goes on to ``--rounds`` self-play rounds in all, with a fresh replay and without
+demonstrations: neither is stored in the checkpoint.)
 
 Instances come from the training family (:mod:`ckboo.family`: 50-300 nodes, N 10-40, dose
 scale x0.1-x10, 1-5 OARs, K 0-0.02, caps down to -15 degrees, offsets, forbidden edges, open and
