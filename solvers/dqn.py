@@ -36,10 +36,17 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
 
 @lru_cache(maxsize=4)
 def _loaded(path: str):
-    """(network, training-domain ranges) of a checkpoint, loaded once per process."""
+    """(network, training-domain ranges) of a checkpoint, loaded once per process, then run
+    once on a tiny instance: torch's one-time set-up (0.3-0.8 s on the first forward pass)
+    happens here, outside every timed solve, not inside the first job's time limit."""
+    from ckboo.generator import GeneratorConfig, ParametricDoseSource, random_instance
     from ckboo.rl.checkpoint import load_checkpoint
+    from ckboo.rl.policy import greedy_decode
 
     net, meta = load_checkpoint(path)
+    tiny = random_instance(0, GeneratorConfig(n_beam_nodes=8, n_beams=3), source=ParametricDoseSource())
+    with torch_threads(INFERENCE_THREADS):
+        greedy_decode(net, [tiny])
     return net, meta.get("domain") or {}
 
 
