@@ -50,11 +50,10 @@ def best_known(which: str, stall: int, workers: int) -> None:
     if not files:
         raise SystemExit(f"best_known: no instance files in {folder}")
     items = load_all(files)
-    a = argparse.Namespace(set=which, stall=stall, workers=workers)
-    stop = Stop(max_stall=a.stall, max_iterations=20 * a.stall)
+    stop = Stop(max_stall=stall, max_iterations=20 * stall)
     jobs = make_jobs(items, [SolverSpec("ils", stops=(stop,))], [0])
-    store = JobStore(REPO_ROOT / "runs" / f"best_known_{a.set.replace('/', '_')}")  # resumable; not in git
-    res = run(jobs, make_executor(a.workers), store=store, desc=f"best known ({a.set})")
+    store = JobStore(REPO_ROOT / "runs" / f"best_known_{which.replace('/', '_')}")  # resumable; not in git
+    res = run(jobs, make_executor(workers), store=store, desc=f"best known ({which})")
     rows = []
     for job, out in res.pairs():
         s = out.solution

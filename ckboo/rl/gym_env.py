@@ -57,7 +57,7 @@ def _load(instances: Instance | str | Path | Sequence[Instance | str | Path]) ->
         files = sorted(p.glob("*.json")) if p.is_dir() else [p]
         if not files:
             raise ValueError(f"{ENV_ID}: no instance files in {p}")
-        out += [load_instance(f) for f in files if f.name != "best_known.csv"]
+        out += [load_instance(f) for f in files]
     if not out:
         raise ValueError(f"{ENV_ID}: 'instances' is empty")
     sizes = sorted({i.n_nodes for i in out})
@@ -98,7 +98,7 @@ class BeamOrientationEnv(gym.Env):
         self._next += 1
         # objective units: the return is minus the evaluator's total
         self._env = BatchEnv(stack_instances([self.instance]), reward_scale=1.0, normalized=False)
-        return self._obs(), self._info()
+        return self._observe(self.action_masks())
 
     def step(self, action):
         if self._env is None:
@@ -106,13 +106,16 @@ class BeamOrientationEnv(gym.Env):
         a = int(action)
         mask = self.action_masks()
         if not (0 <= a < mask.size and mask[a]):
-            return self._obs(), -self.invalid_penalty, True, False, self._info(invalid_action=True)
+            obs, info = self._observe(mask, invalid_action=True)
+            return obs, -self.invalid_penalty, True, False, info
         r = float(self._env.step(torch.tensor([a]))[0])
+        mask = self.action_masks()  # the new state's, computed once for the flags, obs and info
         terminated = self._env.done
-        truncated = not terminated and not self.action_masks().any()
+        truncated = not terminated and not mask.any()
         if truncated:
             r -= self.invalid_penalty
-        return self._obs(), r, terminated, truncated, self._info()
+        obs, info = self._observe(mask)
+        return obs, r, terminated, truncated, info
 
     def action_masks(self) -> np.ndarray:
         if self._env is None or self._env.done:
@@ -125,28 +128,24 @@ class BeamOrientationEnv(gym.Env):
         """The beams chosen so far in this episode."""
         return [] if self._env is None else self._env.sequence[0, :self._env.t].tolist()
 
-    def _obs(self) -> dict:
+    def _observe(self, mask: np.ndarray, invalid_action: bool = False) -> tuple[dict, dict]:
+        """(observation, info) of the current state, given its action mask."""
         env = self._env
         d = env.d
         cost = env.step_costs()[0] / d.cost_scale[0]
-        cost = torch.where(torch.isfinite(cost) & self._mask_tensor(), cost, torch.zeros_like(cost))
+        cost = torch.where(torch.isfinite(cost) & torch.as_tensor(mask), cost, torch.zeros_like(cost))
         cost = cost.clamp(max=STEP_COST_CAP)
-        return {
+        obs = {
             "node_features": d.node_feats[0].numpy().copy(),
             "visited": env.selected[0].numpy().astype(np.int8),
             "current": int(env.current[0]),
             "step_cost": cost.numpy().astype(np.float32),
             "steps_left": np.array([(d.n_beams - env.t) / d.n_beams], dtype=np.float32),
         }
-
-    def _mask_tensor(self) -> torch.Tensor:
-        return torch.as_tensor(self.action_masks())
-
-    def _info(self, invalid_action: bool = False) -> dict:
-        info = {"action_mask": self.action_masks().astype(np.int8), "instance": self.instance.name}
+        info = {"action_mask": mask.astype(np.int8), "instance": self.instance.name}
         if invalid_action:
             info["invalid_action"] = True
-        return info
+        return obs, info
 
 
 if ENV_ID not in gym.registry:
