@@ -96,12 +96,29 @@ def instance_files(spec: str) -> list[Path]:
 
 
 def load_all(paths: Sequence[Path]) -> list[LoadedInstance]:
+    """Load every file; one that fails becomes an error row and the others still run.
+
+    Rows, figures and the plan quality are keyed by the instance's ``name``, so a second file
+    with a name already taken is refused (its rows would merge into the first one's)."""
     out = []
+    owner: dict[str, Path] = {}
     for p in paths:
         try:
-            out.append(LoadedInstance(p, load_instance(p)))
+            inst = load_instance(p)
         except InstanceError as exc:
             out.append(LoadedInstance(p, None, str(exc)))
+            continue
+        except Exception as exc:  # a loader bug must cost this file's rows only
+            out.append(LoadedInstance(p, None, f"{p}: could not be loaded ({type(exc).__name__}: "
+                                               f"{exc}); please report this file"))
+            continue
+        if inst.name in owner:
+            out.append(LoadedInstance(p, None, str(InstanceError(
+                str(p), "name", f"already used by {owner[inst.name]} in this run; instance names "
+                "must be unique (rename one)", inst.name))))
+            continue
+        owner[inst.name] = p
+        out.append(LoadedInstance(p, inst))
     return out
 
 

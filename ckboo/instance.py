@@ -13,6 +13,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from functools import cached_property
@@ -30,6 +31,25 @@ SPEC_FIELDS = (
     "spread_K", "return_home", "forbidden", "clinical_order",
 )
 REQUIRED_FIELDS = tuple(f for f in SPEC_FIELDS if f not in ("forbidden", "clinical_order"))
+
+# The supported input ranges (README, "Inputs"). Outside them a file is refused with a message
+# naming the limit: past them the solvers' memory grows as n^2 (2,000 nodes: 32 MB per dense
+# matrix, ~0.3 GB in all for the largest solver) and float64 sums of the objective can overflow.
+MAX_NODES = 2000  # nodes including home
+MAX_FILE_BYTES = 64 * 2**20
+MAX_NAME_CHARS = 200
+MAX_STRUCTURES = 64
+MAX_EXTRA_DEPTH = 32  # nesting depth of the free-form extra fields (e.g. "generator")
+MAX_ABS_COORD_MM = 1e6  # coordinates and isocenter within +-1 km
+MIN_EXTENT_MM = 1e-3  # the nodes must span at least a micrometre
+MIN_ISO_DISTANCE = 1e-6  # every node at least this share of the extent away from the isocenter
+MAX_WEIGHT = 1e6
+MIN_TARGET_WEIGHT = 1e-6
+MAX_DOSE = 1e12
+MIN_TARGET_DOSE = 1e-12  # target dose of every beam node, in the file's own dose unit
+MAX_BEAM_SCORE = 1e6  # weighted OAR dose / weighted target dose of one beam
+MAX_SPREAD_K = 10.0  # 5,000 x the paper's K = 0.002
+MIN_RAY_SEPARATION = 1e-12  # 1 - cos of the angle between two beams (K > 0 only)
 
 
 class InstanceError(ValueError):
@@ -49,6 +69,9 @@ class InstanceError(ValueError):
 class Structure:
     role: str
     weight: float
+
+
+DIST_BLOCK = 256
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
@@ -146,8 +169,13 @@ class Instance:
 
     @cached_property
     def dist_mm(self) -> np.ndarray:
-        diff = self.coords[:, None, :] - self.coords[None, :, :]
-        return _ro(np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
+        # in blocks of rows: the n x n x 3 difference tensor would be 100 MB at 2,000 nodes
+        n, c = self.n_nodes, self.coords
+        out = np.empty((n, n))
+        for a in range(0, n, DIST_BLOCK):
+            diff = c[a:a + DIST_BLOCK, None, :] - c[None, :, :]
+            out[a:a + DIST_BLOCK] = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        return _ro(out)
 
     @cached_property
     def dist(self) -> np.ndarray:
@@ -191,6 +219,16 @@ class Instance:
             a[i, j] = a[j, i] = False
         return _ro(a)
 
+    @cached_property
+    def infeasibility(self) -> str | None:
+        """Why no sequence can exist (a cheap proof, :mod:`ckboo.feasibility`), or None when
+        no such proof was found; every solver answers ``infeasible`` with this reason."""
+        if not self.forbidden:  # the complete graph: a sequence always exists (n_beams < n)
+            return None
+        from ckboo.feasibility import infeasibility_reason
+
+        return infeasibility_reason(self.allowed, self.home, self.n_beams, self.return_home)
+
     def __repr__(self) -> str:
         return (
             f"Instance(name={self.name!r}, n_nodes={self.n_nodes}, n_beams={self.n_beams}, "
@@ -200,18 +238,51 @@ class Instance:
 
 # ----- file I/O -----------------------------------------------------------------------------
 def load_instance(path: str | os.PathLike) -> Instance:
+    """Read and validate one instance file; every problem is an :class:`InstanceError`."""
     p = Path(path)
     src = str(p)
     try:
-        text = p.read_text(encoding="utf-8")
+        st = p.stat()
+        if not stat.S_ISREG(st.st_mode):  # a folder, or a pipe that would block the read
+            raise InstanceError(src, "<file>", "not a regular file", str(p))
+        size = st.st_size
+        if size > MAX_FILE_BYTES:
+            raise InstanceError(src, "<file>", f"file is larger than the supported "
+                                f"{MAX_FILE_BYTES // 2**20} MiB", size)
+        raw = p.read_bytes()
     except OSError as exc:
-        raise InstanceError(src, "<file>", f"cannot read file: {exc.strerror}", str(p)) from None
+        raise InstanceError(src, "<file>", f"cannot read file: {exc.strerror or exc}",
+                            str(p)) from None
     try:
-        data = json.loads(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InstanceError(src, "<file>", f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at "
+                            f"offset {exc.start}); instance files are UTF-8 JSON",
+                            raw[max(0, exc.start - 10): exc.start + 10]) from None
+    return Instance.from_dict(parse_json(text, src), source=src)
+
+
+def parse_json(text: str, src: str) -> Any:
+    """JSON text to Python values, refusing what ``json.loads`` would take silently (a key
+    given twice keeps only its last value) or fail on deep inside (nesting past the recursion
+    limit)."""
+
+    def no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in pairs:
+            if k in out:
+                raise InstanceError(src, k, "key given twice in one JSON object", v)
+            out[k] = v
+        return out
+
+    try:
+        return json.loads(text, object_pairs_hook=no_duplicates)
     except json.JSONDecodeError as exc:
         raise InstanceError(src, "<file>", f"not valid JSON: {exc.msg} at line {exc.lineno}",
                             text[max(0, exc.pos - 20): exc.pos + 20]) from None
-    return Instance.from_dict(data, source=src)
+    except RecursionError:
+        raise InstanceError(src, "<file>", "JSON nested too deeply to read",
+                            text[:40]) from None
 
 
 def save_instance(instance: Instance, path: str | os.PathLike) -> Path:
@@ -231,10 +302,20 @@ def _is_num(v: Any) -> bool:
 def _finite_float(src: str, fld: str, v: Any) -> float:
     if not _is_num(v):
         raise InstanceError(src, fld, "must be a number", v)
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # an integer literal beyond float64, e.g. 10**400
+        f = math.inf
     if not math.isfinite(f):
         raise InstanceError(src, fld, "must be finite", v)
     return f
+
+
+def _in_range(src: str, fld: str, v: float, lo: float, hi: float, what: str = "") -> float:
+    if not lo <= v <= hi:
+        raise InstanceError(src, fld, f"{what or 'must be'} within the supported range "
+                            f"[{lo:g}, {hi:g}]", v)
+    return v
 
 
 def _vector(src: str, fld: str, v: Any, length: int | None) -> np.ndarray:
@@ -243,6 +324,23 @@ def _vector(src: str, fld: str, v: Any, length: int | None) -> np.ndarray:
     if length is not None and len(v) != length:
         raise InstanceError(src, fld, f"must have {length} entries, has {len(v)}", v)
     return np.array([_finite_float(src, f"{fld}[{i}]", x) for i, x in enumerate(v)], dtype=float)
+
+
+def _depth(v: Any, limit: int) -> int:
+    """Nesting depth of a JSON value, counted up to ``limit + 1`` (iterative: no recursion)."""
+    stack, deepest = [(v, 1)], 0
+    while stack:
+        x, d = stack.pop()
+        if d > limit:
+            return d
+        if isinstance(x, Mapping):
+            stack.extend((y, d + 1) for y in x.values())
+        elif isinstance(x, list | tuple):
+            stack.extend((y, d + 1) for y in x)
+        else:
+            d -= 1
+        deepest = max(deepest, d)
+    return deepest
 
 
 def _node_index(src: str, fld: str, v: Any, n: int) -> int:
@@ -265,14 +363,29 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
     name = d["name"]
     if not isinstance(name, str) or not name.strip():
         raise InstanceError(src, "name", "must be a non-empty string", name)
+    if len(name) > MAX_NAME_CHARS:
+        raise InstanceError(src, "name", f"longer than the supported {MAX_NAME_CHARS} characters",
+                            name)
+    if any(not ch.isprintable() for ch in name):
+        raise InstanceError(src, "name", "must not contain control characters", name)
 
     coords_raw = d["coords_mm"]
     if not isinstance(coords_raw, list | tuple | np.ndarray) or len(coords_raw) < 2:
         raise InstanceError(src, "coords_mm", "must be a list of at least two [x, y, z] nodes",
                             coords_raw)
+    if len(coords_raw) > MAX_NODES:
+        raise InstanceError(src, "coords_mm", f"{len(coords_raw)} nodes; the supported maximum is "
+                            f"{MAX_NODES} (home included)", len(coords_raw))
     coords = np.stack([_vector(src, f"coords_mm[{i}]", c, 3) for i, c in enumerate(coords_raw)])
     n = coords.shape[0]
     iso = _vector(src, "isocenter_mm", d["isocenter_mm"], 3)
+    for fld, arr in (("coords_mm", coords), ("isocenter_mm", iso[None, :])):
+        far = np.argwhere(np.abs(arr) > MAX_ABS_COORD_MM)
+        if far.size:
+            i, k = (int(v) for v in far[0])
+            where = f"coords_mm[{i}][{k}]" if fld == "coords_mm" else f"isocenter_mm[{k}]"
+            _in_range(src, where, float(arr[i, k]), -MAX_ABS_COORD_MM, MAX_ABS_COORD_MM,
+                      "coordinate (mm) must be")
 
     home = _node_index(src, "home", d["home"], n)
     n_beam_nodes = n - 1
@@ -287,20 +400,26 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
     extent = float(np.max(coords.max(axis=0) - coords.min(axis=0)))
     if extent <= 0:
         raise InstanceError(src, "coords_mm", "all nodes coincide", coords_raw[0])
+    if extent < MIN_EXTENT_MM:
+        raise InstanceError(src, "coords_mm", f"the nodes span {extent:.3g} mm, below the "
+                            f"supported {MIN_EXTENT_MM:g} mm", extent)
     _, first, counts = np.unique(coords, axis=0, return_index=True, return_counts=True)
     if np.any(counts > 1):
         dup_row = coords[first[np.argmax(counts > 1)]]
         dups = np.flatnonzero(np.all(coords == dup_row, axis=1)).tolist()
         raise InstanceError(src, "coords_mm", f"duplicate nodes {dups}", dup_row.tolist())
     radii = np.linalg.norm(coords - iso, axis=1)
-    tol = 1e-9 * max(extent, float(np.max(radii)))
-    if np.any(radii <= tol):
-        i = int(np.argmin(radii))
-        raise InstanceError(src, f"coords_mm[{i}]", "node lies at the isocenter", coords[i].tolist())
+    i = int(np.argmin(radii))
+    if radii[i] <= MIN_ISO_DISTANCE * extent:
+        raise InstanceError(src, f"coords_mm[{i}]", f"node lies at the isocenter (closer than "
+                            f"{MIN_ISO_DISTANCE:g} x the nodes' extent)", coords[i].tolist())
 
     structures_raw = d["structures"]
     if not isinstance(structures_raw, Mapping) or not structures_raw:
         raise InstanceError(src, "structures", "must be a non-empty object", structures_raw)
+    if len(structures_raw) > MAX_STRUCTURES:
+        raise InstanceError(src, "structures", f"{len(structures_raw)} structures; the supported "
+                            f"maximum is {MAX_STRUCTURES}", sorted(structures_raw)[:5])
     structures: dict[str, Structure] = {}
     for sname, spec in structures_raw.items():
         fld = f"structures.{sname}"
@@ -312,6 +431,7 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
         w = _finite_float(src, f"{fld}.weight", spec.get("weight"))
         if w < 0:
             raise InstanceError(src, f"{fld}.weight", "must be >= 0", w)
+        _in_range(src, f"{fld}.weight", w, 0.0, MAX_WEIGHT)
         structures[str(sname)] = Structure(role=role, weight=w)
     targets = [k for k, s in structures.items() if s.role == "target"]
     if len(targets) != 1:
@@ -320,6 +440,8 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
     if structures[targets[0]].weight <= 0:
         raise InstanceError(src, f"structures.{targets[0]}.weight", "target weight must be > 0",
                             structures[targets[0]].weight)
+    _in_range(src, f"structures.{targets[0]}.weight", structures[targets[0]].weight,
+              MIN_TARGET_WEIGHT, MAX_WEIGHT, "target weight must be")
 
     dose_raw = d["dose"]
     if not isinstance(dose_raw, Mapping):
@@ -338,22 +460,41 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
         if neg.size:
             raise InstanceError(src, f"dose.{sname}[{int(neg[0])}]", "dose must be >= 0",
                                 float(arr[neg[0]]))
+        big = np.flatnonzero(arr > MAX_DOSE)
+        if big.size:
+            _in_range(src, f"dose.{sname}[{int(big[0])}]", float(arr[big[0]]), 0.0, MAX_DOSE,
+                      "dose must be")
         dose[sname] = _ro(arr)
     tgt = dose[targets[0]]
-    zero = [i for i in range(n) if i != home and tgt[i] <= 0]
+    zero = [i for i in range(n) if i != home and tgt[i] < MIN_TARGET_DOSE]
     if zero:
         raise InstanceError(src, f"dose.{targets[0]}[{zero[0]}]",
-                            "target dose must be > 0 for every beam node", float(tgt[zero[0]]))
+                            f"target dose must be >= {MIN_TARGET_DOSE:g} for every beam node",
+                            float(tgt[zero[0]]))
+    oar_sum = np.zeros(n)
+    for sname, st in structures.items():
+        if st.role == "oar":
+            oar_sum += st.weight * dose[sname]
+    score = oar_sum / (structures[targets[0]].weight * np.where(tgt > 0, tgt, 1.0))
+    score[home] = 0.0
+    worst = int(np.argmax(score))
+    if score[worst] > MAX_BEAM_SCORE:
+        raise InstanceError(src, f"dose.{targets[0]}[{worst}]",
+                            f"beam score (weighted OAR dose / weighted target dose) "
+                            f"{score[worst]:.3g} is above the supported {MAX_BEAM_SCORE:g}: "
+                            "a target dose far too small or an OAR dose or weight far too large",
+                            float(tgt[worst]))
 
     K = _finite_float(src, "spread_K", d["spread_K"])
     if K < 0:
         raise InstanceError(src, "spread_K", "must be >= 0", K)
+    _in_range(src, "spread_K", K, 0.0, MAX_SPREAD_K)
     if K > 0:
         dirs = (coords - iso) / radii[:, None]
         beams = [i for i in range(n) if i != home]
         cos = dirs[beams] @ dirs[beams].T
         np.fill_diagonal(cos, -1.0)
-        if np.max(cos) >= 1.0 - 1e-12:
+        if np.max(cos) >= 1.0 - MIN_RAY_SEPARATION:
             a, b = np.unravel_index(int(np.argmax(cos)), cos.shape)
             raise InstanceError(src, "coords_mm",
                                 f"beam nodes {beams[a]} and {beams[b]} lie on one ray from the "
@@ -394,6 +535,10 @@ def _validated_fields(d: Mapping[str, Any], src: str) -> dict[str, Any]:
         order = tuple(idx)
 
     extra = {k: v for k, v in d.items() if k not in SPEC_FIELDS}
+    for k, v in extra.items():
+        if _depth(v, MAX_EXTRA_DEPTH) > MAX_EXTRA_DEPTH:
+            raise InstanceError(src, k, f"nested deeper than the supported {MAX_EXTRA_DEPTH} levels",
+                                type(v).__name__)
     return {
         "name": name, "n_beams": int(nb), "home": home, "isocenter": _ro(iso),
         "coords": _ro(coords), "structures": structures, "dose": dose, "spread_K": K,

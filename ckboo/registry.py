@@ -53,6 +53,35 @@ class SolverParameterError(ValueError):
     """A solver parameter that does not exist or has a bad value."""
 
 
+def checked_int(solver: str, name: str, value: Any, lo: int, hi: int) -> int:
+    """``value`` as an int in [lo, hi], or a :class:`SolverParameterError` naming it (a bool, a
+    float such as 2.5 or a string is refused, not truncated)."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise SolverParameterError(f"solver {solver!r}: {name} must be an integer, got {value!r}")
+    if not lo <= int(value) <= hi:
+        raise SolverParameterError(f"solver {solver!r}: {name} must be in [{lo}, {hi}], got {value}")
+    return int(value)
+
+
+def checked_float(solver: str, name: str, value: Any, lo: float, hi: float,
+                  *, open_low: bool = False) -> float:
+    """``value`` as a finite float in [lo, hi] ((lo, hi] with ``open_low``), or a
+    :class:`SolverParameterError` naming it."""
+    import math
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise SolverParameterError(f"solver {solver!r}: {name} must be a finite number, got {value!r}")
+    v = float(value)
+    if v < lo or v > hi or (open_low and v == lo):
+        side = "(" if open_low else "["
+        raise SolverParameterError(f"solver {solver!r}: {name} must be in {side}{lo:g}, {hi:g}], "
+                                   f"got {value}")
+    return v
+
+
 _REGISTRY: dict[str, type[Solver]] = {}
 
 

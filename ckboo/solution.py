@@ -53,6 +53,9 @@ def make_solution(instance: Instance, solver: str, sequence: Sequence[int] | Non
         if not breakdown.feasible:
             raise InfeasibleSolutionError(
                 f"solver {solver!r} returned a path over a forbidden edge on {instance.name}")
+        if not math.isfinite(breakdown.total):  # the load-time ranges make this a bug
+            raise ArithmeticError(f"solver {solver!r}: objective {breakdown.total} is not finite on "
+                                  f"{instance.name}; the instance's ranges should prevent this")
     elif status in ("optimal", "feasible", "reference"):
         raise ValueError(f"status {status!r} needs a sequence")
     return Solution(solver=solver, instance=instance.name, sequence=seq, breakdown=breakdown,

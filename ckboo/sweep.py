@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from ckboo.harness import SolverSpec
-from ckboo.registry import SolverParameterError, UnknownSolverError, resolved_parameters
+from ckboo.registry import UnknownSolverError, make_solver, resolved_parameters
 from ckboo.stop import Stop, StopError
 
 TOP_KEYS = {"instances", "patients", "seeds", "fmo", "wall_cap_s", "solvers", "name"}
@@ -109,7 +109,8 @@ def parse_sweep(data: Mapping[str, Any], src: str = "<sweep>") -> Sweep:
             raise err(f"{where}.params", "expected a table", params)
         try:
             resolved_parameters(str(name), dict(params))
-        except (UnknownSolverError, SolverParameterError) as exc:
+            make_solver(str(name), **dict(params))  # the values too, before any work starts
+        except (UnknownSolverError, ValueError) as exc:  # incl. a bad checkpoint file
             raise SweepError(f"{src}: field '{where}': {exc}") from None
         raw_stops = e.get("stops", [])
         if not isinstance(raw_stops, list):

@@ -31,22 +31,7 @@ class SearchLimitReached(Exception):
 
 def quick_infeasibility(instance: Instance) -> str | None:
     """A cheap proof of infeasibility, or None when none is found (not a proof of feasibility)."""
-    allowed = instance.allowed
-    # every sequence lives in home's connected component of the allowed graph
-    seen = {instance.home}
-    frontier = [instance.home]
-    while frontier:
-        i = frontier.pop()
-        for j in np.flatnonzero(allowed[i]):
-            if int(j) not in seen:
-                seen.add(int(j))
-                frontier.append(int(j))
-    if len(seen) - 1 < instance.n_beams:
-        return (f"only {len(seen) - 1} beam nodes are reachable from home over allowed edges, "
-                f"n_beams = {instance.n_beams}")
-    if instance.return_home and instance.n_beams >= 2 and allowed[instance.home].sum() < 2:
-        return "home has fewer than two allowed edges, so no tour can leave and return"
-    return None
+    return instance.infeasibility
 
 
 def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 200_000,

@@ -40,12 +40,13 @@ import time
 from pathlib import Path
 
 import networkx as nx
+import numpy as np
 from ortools.sat.python import cp_model
 
 from ckboo.atomic import write_text_atomic
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
-from ckboo.registry import Solver, register
+from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import Stop, Tracker
 from ckboo.threads import job_threads
@@ -54,6 +55,10 @@ from solvers.ils import DEFAULT_STOP as ILS_STOP
 from solvers.ils import ils_sequence
 
 DEFAULT_SCALE = 1e6
+# Above this many beam nodes the model is not built: CP-SAT's memory grows with the pair
+# variables (measured with the default budget: 200 beam nodes 1.0 GB, 300 nodes 2.0 GB, 1,000
+# nodes 5.2 GB and 110 s).
+MAX_EXACT_BEAM_NODES = 300
 FORMULATIONS = ("circuit", "lazy")
 
 
@@ -66,6 +71,21 @@ def _check(deadline: float | None) -> None:
         raise OutOfTime
 
 
+MAX_OBJECTIVE_UNITS = 2.0**53  # CP-SAT needs the objective's |coefficient| sum within int64
+
+
+def safe_scale(inst: Instance, cap: float | None) -> float:
+    """The largest scale at which the sum of every objective coefficient stays below 2^53
+    (exact in float64, far inside int64): the default 10^6 unless spread or dose terms are
+    huge, where a smaller scale keeps the model valid and its bound still a floor."""
+    beams = inst.beam_nodes
+    spread = inst.spread[np.ix_(beams, beams)]
+    if cap is not None:
+        spread = np.minimum(spread, cap)
+    total = (float(np.sum(inst.beam_score)) + float(np.sum(inst.dist)) + float(np.sum(spread)) / 2)
+    return MAX_OBJECTIVE_UNITS / max(total, 1e-300)
+
+
 class _Model:
     """The shared part of both formulations: y, z, cardinality, dose and spread terms.
     Building counts against the wall limit: it stops with :class:`OutOfTime` at ``deadline``."""
@@ -73,7 +93,7 @@ class _Model:
     def __init__(self, inst: Instance, scale: float, cap: float | None, deadline: float | None):
         self.inst = inst
         self.deadline = deadline
-        self.scale = scale
+        self.scale = min(scale, safe_scale(inst, cap))
         self.m = cp_model.CpModel()
         self.beams = [int(b) for b in inst.beam_nodes]
         self.y = {b: self.m.new_bool_var(f"y{b}") for b in self.beams}
@@ -210,16 +230,16 @@ class CpSatSolver(Solver):
                  scale: float = DEFAULT_SCALE, log_path: str | Path | None = None) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
-        if workers is not None and workers < 1:
-            raise ValueError(f"workers must be >= 1, got {workers}")
-        if not 0 < hint_fraction <= 1:
-            raise ValueError(f"hint_fraction must be in (0, 1], got {hint_fraction}")
+        for flag, v in (("hint", hint), ("coupling", coupling)):
+            if not isinstance(v, bool):
+                raise SolverParameterError(f"solver 'cpsat': {flag} must be true or false, got {v!r}")
         self.formulation = formulation
-        self.workers = workers
+        self.workers = None if workers is None else checked_int(self.name, "workers", workers, 1, 256)
         self.hint = hint
-        self.hint_fraction = hint_fraction
+        self.hint_fraction = checked_float(self.name, "hint_fraction", hint_fraction, 0.0, 1.0,
+                                           open_low=True)
         self.coupling = coupling
-        self.scale = scale
+        self.scale = checked_float(self.name, "scale", scale, 1.0, 1e12)
         self.log_path = Path(log_path) if log_path else None
 
     # ------------------------------------------------------------------------------------
@@ -245,6 +265,15 @@ class CpSatSolver(Solver):
                 warm = None
         cap = evaluate(inst, warm).total if warm is not None else None
         extras["hint_objective"] = cap
+        n_beam_nodes = inst.n_nodes - 1
+        if n_beam_nodes > MAX_EXACT_BEAM_NODES:
+            note = (f"exact model not built: {n_beam_nodes} beam nodes is above the "
+                    f"{MAX_EXACT_BEAM_NODES} it supports (its memory grows with the "
+                    f"{n_beam_nodes * (n_beam_nodes - 1) // 2:,} beam pairs; 2.0 GB measured at "
+                    f"300 nodes); this row is the ILS warm start, without a bound")
+            extras.update(reason=note, warnings=[note], stopped_by="size")
+            return make_solution(inst, self.name, warm, status="feasible" if warm else "unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
         log_lines: list[str] = []
         bound = None
         try:
@@ -311,9 +340,10 @@ class CpSatSolver(Solver):
                                   else "time")
         return solver, code
 
-    def _bound(self, solver: cp_model.CpSolver, code: int) -> float | None:
+    @staticmethod
+    def _bound(solver: cp_model.CpSolver, code: int, scale: float) -> float | None:
         if code in (cp_model.OPTIMAL, cp_model.FEASIBLE) or solver.best_objective_bound > -1e300:
-            return float(solver.best_objective_bound) / self.scale
+            return float(solver.best_objective_bound) / scale
         return None
 
     def _solve_circuit(self, inst: Instance, cap, warm, tracker, seed, log_lines):
@@ -362,7 +392,7 @@ class CpSatSolver(Solver):
             return "infeasible", None, None
         if code == cp_model.MODEL_INVALID:
             raise RuntimeError(f"cpsat: invalid model: {m.validate()}")
-        bound = self._bound(solver, code)
+        bound = self._bound(solver, code, mod.scale)
         if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):
             return "unknown", None, bound
         # read the arcs among the selected nodes only: (N + 1)^2 look-ups, not all M^2 arcs
@@ -436,7 +466,7 @@ class CpSatSolver(Solver):
                 raise RuntimeError(f"cpsat: invalid model: {m.validate()}")
             # every round solves a relaxation of the final model: each bound is valid, and a
             # round cut short by the time limit may prove less than an earlier one did
-            b = self._bound(solver, code)
+            b = self._bound(solver, code, mod.scale)
             if b is not None:
                 bound = b if bound is None else max(bound, b)
             if code not in (cp_model.OPTIMAL, cp_model.FEASIBLE):

@@ -23,7 +23,7 @@ from typing import Any
 
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
-from ckboo.registry import Solver, register
+from ckboo.registry import Solver, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import NO_LIMIT, Stop
 from ckboo.threads import torch_threads
@@ -151,9 +151,9 @@ class DqnSearch(_CheckpointSolver):
 
     def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 8, tau: float = 0.01
                  ) -> None:
-        if k < 1:
-            raise ValueError(f"k must be >= 1, got {k}")
-        self.checkpoint, self.k, self.tau = str(checkpoint), k, tau
+        self.k = checked_int(self.name, "k", k, 1, 4096)
+        self.tau = checked_float(self.name, "tau", tau, 0.0, 1e6, open_low=True)
+        self.checkpoint = str(checkpoint)
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, register
+from ckboo.instance import MAX_NODES, Instance
+from ckboo.registry import Solver, checked_int, register
 from ckboo.solution import Solution
 from ckboo.stop import NO_LIMIT, Stop
 from solvers.construct import build_sequence, packaged
@@ -44,9 +44,7 @@ class NearestNHeuristic(Solver):
     color = "tab:orange"
 
     def __init__(self, n_nearest: int = DEFAULT_N_NEAREST) -> None:
-        if n_nearest < 1:
-            raise ValueError(f"heuristic: n_nearest must be >= 1, got {n_nearest}")
-        self.n_nearest = n_nearest
+        self.n_nearest = checked_int(self.name, "n_nearest", n_nearest, 1, MAX_NODES)
 
     def rank(self, instance: Instance, cur: int, partial: list[int], cand: np.ndarray
              ) -> np.ndarray:

@@ -117,7 +117,9 @@ class TourState:
                 k = -1 if use_bridge[m, p] else int(other_k[m, p])
                 best = (float(delta[m, p]), ("exchange", int(p), int(X[m]), k))
         # relocation of each selected beam to its best other edge
-        insS = D[np.ix_(s, ea)] + D[np.ix_(s, eb)] - base  # N x (N+1)
+        with np.errstate(invalid="ignore"):  # inf - inf where edges are forbidden
+            insS = D[np.ix_(s, ea)] + D[np.ix_(s, eb)] - base  # N x (N+1)
+        insS[np.isnan(insS)] = np.inf
         rows = np.arange(N)
         insS[rows, rows] = np.inf
         insS[rows, rows + 1] = np.inf
@@ -168,8 +170,9 @@ class TourState:
                 r = D[a, first] + D[last, b] - D[a, b]
                 if not np.isfinite(r):
                     continue
-                fwd = D[ea, first] + D[last, eb] - base
-                rev = D[ea, last] + D[first, eb] - base
+                with np.errstate(invalid="ignore"):  # inf - inf where edges are forbidden
+                    fwd = np.nan_to_num(D[ea, first] + D[last, eb] - base, nan=np.inf)
+                    rev = np.nan_to_num(D[ea, last] + D[first, eb] - base, nan=np.inf)
                 touching = (k >= i - 1) & (k <= i + L - 1)
                 fwd = np.where(touching, np.inf, fwd)
                 rev = np.where(touching, np.inf, rev)
@@ -215,8 +218,12 @@ class TourState:
         for _ in range(n_swaps):
             X = self.unselected()
             if X.size == 0:
+                if len(self.seq) < 2:  # one beam and no other node: nothing can change
+                    break
                 p, q = rng.choice(len(self.seq), 2, replace=False)
                 self.seq[p], self.seq[q] = self.seq[q], self.seq[p]
+                if not math.isfinite(self.full_cost()):  # the swap crossed a forbidden edge
+                    self.seq[p], self.seq[q] = self.seq[q], self.seq[p]
                 continue
             for _try in range(10):
                 p, x = int(rng.integers(len(self.seq))), int(rng.choice(X))
@@ -269,6 +276,7 @@ def polish(instance: Instance, sequence: Sequence[int], tracker: Tracker, *, see
     st.descend(tracker.deadline)
     best_seq, best_cost = list(st.seq), st.cost
     tracker.best = best_cost
+    kicks = kicks and (len(st.seq) >= 2 or st.unselected().size > 0)  # else one solution only
     while kicks and not tracker.done():
         st.kick(rng, int(rng.integers(2, 5)))
         st.descend(tracker.deadline)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
-from ckboo.registry import Solver, register
+from ckboo.registry import Solver, checked_int, register
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import NO_LIMIT, Stop
 from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
@@ -31,9 +31,7 @@ class RandomSampling(Solver):
     color = "tab:gray"
 
     def __init__(self, n_samples: int = 50) -> None:
-        if n_samples < 1:
-            raise ValueError(f"random: n_samples must be >= 1, got {n_samples}")
-        self.n_samples = n_samples
+        self.n_samples = checked_int(self.name, "n_samples", n_samples, 1, 1_000_000)
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
         t0 = time.perf_counter()

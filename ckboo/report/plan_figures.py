@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ckboo.paths import output_file  # noqa: E402
 from ckboo.planning.dvh import dvh_curve  # noqa: E402
 from ckboo.planning.plan_quality import DVH_STRUCTURES, PatientPlans  # noqa: E402
 from ckboo.report.figures import method_color, save_figure  # noqa: E402
@@ -37,7 +38,7 @@ def plot_dvh(pp: PatientPlans, out_dir: Path) -> Path:
     axes.ravel()[0].legend(fontsize=8)
     fig.suptitle(f"{pp.instance}: cumulative DVH, 25-beam plans vs the full plan")
     fig.tight_layout()
-    return save_figure(fig, out_dir / f"dvh_{pp.instance}.png")
+    return save_figure(fig, output_file(out_dir, "dvh", pp.instance, suffix=".png"))
 
 
 def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
@@ -63,4 +64,4 @@ def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
         fig.colorbar(im, ax=ax, label="dose (Gy)")
     fig.suptitle(f"{pp.instance}: axial dose through the isocenter (>= 10 % of Rx shown)")
     fig.tight_layout()
-    return save_figure(fig, out_dir / f"dose_wash_{pp.instance}_{method}.png")
+    return save_figure(fig, output_file(out_dir, "dose_wash", pp.instance, method, suffix=".png"))

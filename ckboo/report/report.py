@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
-from ckboo.paths import REPO_ROOT, RESULTS_DIR
+from ckboo.paths import REPO_ROOT, RESULTS_DIR, output_file
 from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
 
@@ -430,8 +430,8 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
         seqs = {r["method"]: [int(v) for v in r["sequence"].split()] for _, r in rows.iterrows()}
         if PRIMARY in seqs:
             seqs = dict(sorted(seqs.items(), key=lambda kv: kv[0] != REF))  # DQN drawn on top
-            figs["trajectory"].append(plot_trajectories(it.instance, seqs,
-                                                        out_dir / f"trajectory_{it.name}.png"))
+            path = output_file(out_dir, "trajectory", it.name, suffix=".png")
+            figs["trajectory"].append(plot_trajectories(it.instance, seqs, path))
     return {FIGURE_TITLES[k]: v for k, v in figs.items()}
 
 

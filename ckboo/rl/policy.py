@@ -16,9 +16,14 @@ from ckboo.rl.model import QNetwork
 
 def softmax_actions(q: torch.Tensor, tau: float, generator: torch.Generator | None = None
                     ) -> torch.Tensor:
-    """One action per row, with probability proportional to exp(Q / tau) (masked: -inf)."""
+    """One action per row, with probability proportional to exp(Q / tau) (masked: -inf).
+    A row with every action masked is a forbidden-edge dead end: ValueError, as the
+    environment raises for a greedy step into one."""
     logits = q / tau
-    logits = logits - logits.max(dim=1, keepdim=True).values
+    top = logits.max(dim=1, keepdim=True).values
+    if not bool(torch.isfinite(top).all()):
+        raise ValueError("dead end: no allowed action left (forbidden edges)")
+    logits = logits - top
     return torch.multinomial(torch.softmax(logits, dim=1), 1, generator=generator).squeeze(1)
 
 
@@ -59,12 +64,13 @@ def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,
 
 def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int,
                   deadline: float | None = None) -> list[list[int]]:
-    """The greedy trajectory plus k - 1 Boltzmann samples (one batch). Under a wall limit the
-    greedy one comes first and must finish; samples the limit cuts short are dropped."""
+    """The greedy trajectory plus k - 1 Boltzmann samples (one batch). The greedy one comes
+    first and must finish; samples cut short by the wall limit or by a forbidden-edge dead end
+    (in any row of the batch) are dropped."""
     g = torch.Generator().manual_seed(int(seed))
     seqs = rollout(net, [inst], 0.0, deadline=deadline)
     if k > 1:
-        with contextlib.suppress(DecodeTimeout):
+        with contextlib.suppress(DecodeTimeout, ValueError):
             seqs += rollout(net, [inst] * (k - 1), tau, g, deadline=deadline)
     return [s for s in seqs if len(set(s)) == len(s)]
 

@@ -38,7 +38,7 @@ BAD = [
     ("dose.A", [0.0, 1.0, 1.0], "dose.A", "4 entries"),
     ("dose.A", [0.0, 1.0, -1.0, 3.0], "dose.A[2]", ">= 0"),
     ("dose.A", [0.0, 1.0, float("inf"), 3.0], "dose.A[2]", "finite"),
-    ("dose.Target", [0.0, 2.0, 0.0, 1.0], "dose.Target[2]", "target dose must be > 0"),
+    ("dose.Target", [0.0, 2.0, 0.0, 1.0], "dose.Target[2]", "target dose must be >= 1e-12"),
     ("dose.C", [1.0, 1.0, 1.0, 1.0], "dose", "unknown structure"),
     ("dose.B", _DELETE, "dose", "no dose for structure"),
     ("structures.A.role", "organ", "structures.A.role", "unknown role"),

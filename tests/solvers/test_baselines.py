@@ -77,9 +77,15 @@ def test_forbidden_edges_are_avoided(name, small_random):
 
 @pytest.mark.parametrize("name", OPTIMIZERS)
 def test_infeasible_instances_are_reported_not_raised(name, tiny_data):
-    # every beam is reachable from home only: no two beams may follow each other
+    # every beam is reachable from home only: no two beams may follow each other (the load-time
+    # degree check proves it)
     tiny_data["forbidden"] = [[1, 2], [1, 3], [2, 3]]
     s = make_solver(name).solve(Instance.from_dict(tiny_data), Stop(time_limit_s=1), 0)
+    assert s.status == "infeasible" and s.sequence is None and "fewer than two" in s.extras["reason"]
+    # an open path through all three beams, where node 3 touches only home: every cheap check
+    # passes and the exhaustive search proves it
+    open_path = {**tiny_data, "forbidden": [[1, 3], [2, 3]], "n_beams": 3, "return_home": False}
+    s = make_solver(name).solve(Instance.from_dict(open_path), Stop(time_limit_s=1), 0)
     assert s.status == "infeasible" and s.sequence is None and "exhaustive" in s.extras["reason"]
     tiny_data["forbidden"] = [[0, 1], [0, 2], [0, 3]]
     s = make_solver(name).solve(Instance.from_dict(tiny_data), Stop(time_limit_s=1), 0)

@@ -12,6 +12,7 @@ from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.stop import Stop
+from solvers.cpsat import MAX_EXACT_BEAM_NODES
 
 TOL = 1e-4  # coefficients are floored at 1e-6 per unit: <= ~30 terms here
 
@@ -130,8 +131,9 @@ def test_solver_parameters_are_checked():
 
 
 def test_model_building_counts_against_the_wall_limit():
-    """400 nodes: the z variables alone are ~80,000; building used to run past any limit."""
-    inst = random_instance(3, GeneratorConfig(n_beam_nodes=400, n_beams=25))
+    """300 beam nodes, the largest exact model: the z variables alone are ~45,000; building
+    used to run past any limit."""
+    inst = random_instance(3, GeneratorConfig(n_beam_nodes=MAX_EXACT_BEAM_NODES, n_beams=25))
     for limit in (1.0, 3.0):
         t0 = time.perf_counter()
         s = make_solver("cpsat").solve(inst, Stop(time_limit_s=limit), 0)
