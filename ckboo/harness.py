@@ -41,7 +41,7 @@ from ckboo.treatment_time import DEFAULT_TIME_MODEL, TreatmentTimeModel
 TABLE1_COLUMNS = [
     "instance", "method", "objective", "distance_term", "dose_term", "spread_term",
     "exec_time_s", "arm_distance_mm", "treatment_time_min", "n_beams", "n_nodes_visited",
-    "sequence", "status", "seed", "bound", "gap", "mu_per_fraction", "time_limit_s",
+    "sequence", "status", "seed", "bound", "gap", "bound_source", "mu_per_fraction", "time_limit_s",
     "instance_file", "error", "extras", "solver", "params", "stop", "budget_kind",
 ]
 
@@ -266,12 +266,41 @@ def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
                            error=it.error, extras="{}", params="{}", stop="", budget_kind="")
                 rows.append(row)
     mu = monitor_units or {}
+    instances: dict[str, Instance] = {}
     for job, out in result.pairs():
         row = _row(job, out, mu.get((job.instance.name, job.method)), time_model)
         if errors and job.instance.name in errors:
             row["error"] = errors[job.instance.name]
         rows.append(row)
+        instances.setdefault(job.instance.name, job.instance)
+    _proven_gaps(rows, instances)
     return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
+
+
+def _proven_gaps(rows: list[dict[str, Any]], instances: Mapping[str, Instance]) -> None:
+    """Every row with an objective gets the best certified bound known for its instance and its gap
+    to it: the instance's own bound (:func:`ckboo.bounds.instance_bound`) or a bound an exact
+    solver proved in this run (its row's ``extras``), whichever is higher; ``bound_source``
+    says which, so that the number can be recomputed from the instance file or that row."""
+    from ckboo.bounds import instance_bound
+
+    best: dict[str, tuple[float, str]] = {}
+    for name, inst in instances.items():
+        b = instance_bound(inst)
+        best[name] = (b.value, b.method)
+    for row in rows:
+        own = row.get("bound")
+        name = row["instance"]
+        if name in best and isinstance(own, float) and math.isfinite(own) and own > best[name][0]:
+            best[name] = (own, row["method"])
+    for row in rows:  # rows with an objective: not the reference, not a failed or empty row
+        name, obj = row["instance"], row.get("objective")
+        if name not in best or not math.isfinite(best[name][0]) or not (
+                isinstance(obj, float) and math.isfinite(obj)):
+            continue
+        value, source = best[name]
+        row["bound"], row["bound_source"] = value, source
+        row["gap"] = max(0.0, (obj - value) / max(abs(obj), 1e-12))
 
 
 def _row(job: Job, out: JobOutcome, mu: float | None, time_model: TreatmentTimeModel

@@ -31,7 +31,8 @@ REPO = Path(__file__).resolve().parent.parent
 # The code a job's result depends on: the core, the agent's pieces and the solvers. Editing the
 # report, the runner or the planning layer does not invalidate stored solves.
 SOLVING_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
-                "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/rl", "solvers")
+                "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/feasibility.py",
+                "ckboo/bounds.py", "ckboo/rl", "solvers")
 
 
 @lru_cache(maxsize=1)

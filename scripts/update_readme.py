@@ -106,14 +106,15 @@ def table_markdown(df: pd.DataFrame) -> str:
     for name, sub in groups:
         title = name if per_instance else f"mean over {df['instance'].nunique()} instances"
         lines += [f"**{title}**", "",
-                  "| Method | Obj. | Execution time (s) | Total arm distance (mm) | Time (min) "
-                  "| vs clinical |", "|---|---:|---:|---:|---:|---:|"]
+                  "| Method | Obj. | Proven gap | Execution time (s) | Total arm distance (mm) "
+                  "| Time (min) | vs clinical |", "|---|---:|---:|---:|---:|---:|---:|"]
         clin = sub[sub["method"] == "clinical"]["treatment_time_min"].mean()
         for m in dict.fromkeys(sub["method"]):
-            r = sub[sub["method"] == m][["objective", "exec_time_s", "arm_distance_mm",
+            r = sub[sub["method"] == m][["objective", "gap", "exec_time_s", "arm_distance_mm",
                                          "treatment_time_min"]].mean()
             red = 100.0 * (r["treatment_time_min"] / clin - 1.0)
-            lines.append(f"| {m} | {fmt_number(r['objective'], '.3f')} | "
+            gap = "" if pd.isna(r["gap"]) else f"{100 * r['gap']:.1f} %"
+            lines.append(f"| {m} | {fmt_number(r['objective'], '.3f')} | {gap} | "
                          f"{fmt_number(r['exec_time_s'], '.3f')} "
                          f"| {fmt_number(r['arm_distance_mm'], ',.0f')} | "
                          f"{fmt_number(r['treatment_time_min'], '.1f')} | "

@@ -44,6 +44,7 @@ import numpy as np
 from ortools.sat.python import cp_model
 
 from ckboo.atomic import write_text_atomic
+from ckboo.bounds import instance_bound
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
@@ -121,6 +122,16 @@ class _Model:
                 terms = [self.z[min(i, j), max(i, j)] for j in self.beams if j != i]
                 self.m.add(sum(terms) == (N - 1) * self.y[i])
 
+    def minimize(self, lower: float | None) -> None:
+        """The objective, and with ``lower`` (a certified bound on the true objective) the cut
+        objective >= lower: each of a solution's at most 2N + 1 + N(N - 1)/2 terms is rounded
+        down by less than one unit, so the scaled cut stays valid."""
+        expr = sum(self.obj)
+        self.m.minimize(expr)
+        if lower is not None and math.isfinite(lower):
+            N = self.inst.n_beams
+            self.m.add(expr >= self.coef(lower) - (2 * N + 1 + N * (N - 1) // 2))
+
     def coef(self, v: float) -> int:
         return int(math.floor(v * self.scale))
 
@@ -159,15 +170,20 @@ def _params(time_limit: float | None, deterministic_time: float | None, workers:
 
 
 class _FirstSolution(cp_model.CpSolverSolutionCallback):
-    """Records when CP-SAT's search found its first incumbent (perf_counter seconds)."""
+    """Records when CP-SAT's search found its first incumbent (perf_counter seconds) and, with
+    ``events``, every incumbent's model objective (the anytime profile)."""
 
-    def __init__(self) -> None:
+    def __init__(self, events: list | None = None) -> None:
         super().__init__()
         self.at: float | None = None
+        self.events = events
 
     def on_solution_callback(self) -> None:
+        now = time.perf_counter()
         if self.at is None:
-            self.at = time.perf_counter()
+            self.at = now
+        if self.events is not None:
+            self.events.append((now, "incumbent", float(self.objective_value)))
 
 
 def _solve_interruptibly(solver: cp_model.CpSolver, model: cp_model.CpModel,
@@ -226,11 +242,13 @@ class CpSatSolver(Solver):
     default_stop = DEFAULT_STOP
 
     def __init__(self, formulation: str = "circuit", workers: int | None = None, hint: bool = True,
-                 hint_fraction: float = 0.2, coupling: bool = True,
+                 hint_fraction: float = 0.2, coupling: bool = True, use_bound: bool = True,
+                 profile: bool = False,
                  scale: float = DEFAULT_SCALE, log_path: str | Path | None = None) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
-        for flag, v in (("hint", hint), ("coupling", coupling)):
+        for flag, v in (("hint", hint), ("coupling", coupling), ("use_bound", use_bound),
+                        ("profile", profile)):
             if not isinstance(v, bool):
                 raise SolverParameterError(f"solver 'cpsat': {flag} must be true or false, got {v!r}")
         self.formulation = formulation
@@ -239,6 +257,8 @@ class CpSatSolver(Solver):
         self.hint_fraction = checked_float(self.name, "hint_fraction", hint_fraction, 0.0, 1.0,
                                            open_low=True)
         self.coupling = coupling
+        self.use_bound = use_bound
+        self.profile = profile
         self.scale = checked_float(self.name, "scale", scale, 1.0, 1e12)
         self.log_path = Path(log_path) if log_path else None
 
@@ -247,6 +267,9 @@ class CpSatSolver(Solver):
         t0 = time.perf_counter()
         tracker = stop.start(t0)
         self._first_solution_at: float | None = None
+        self._events: list[tuple[float, str, float]] = []  # CP-SAT's, in model units
+        self._model_scale = self.scale
+        profile: list[list] = []  # (seconds since start, what, objective units)
         inst = instance
         warm: list[int] | None = None
         extras: dict = {"formulation": self.formulation,
@@ -265,6 +288,15 @@ class CpSatSolver(Solver):
                 warm = None
         cap = evaluate(inst, warm).total if warm is not None else None
         extras["hint_objective"] = cap
+        if cap is not None:
+            profile.append([time.perf_counter() - t0, "incumbent", cap])
+        self._lower = None
+        if self.use_bound:  # certified, solver-free (ckboo/bounds.py); counts against the limit
+            lower = instance_bound(inst, deadline=tracker.deadline)
+            if math.isfinite(lower.value):
+                self._lower = lower.value
+                extras["instance_bound"] = {"value": lower.value, "method": lower.method}
+                profile.append([time.perf_counter() - t0, "bound", lower.value])
         n_beam_nodes = inst.n_nodes - 1
         if n_beam_nodes > MAX_EXACT_BEAM_NODES:
             note = (f"exact model not built: {n_beam_nodes} beam nodes is above the "
@@ -287,6 +319,9 @@ class CpSatSolver(Solver):
             status, seq = "unknown", None
             extras["reason"] = "the wall limit passed while the model was being built or solved"
         extras["stopped_by"] = tracker.stopped_by or ("time" if tracker.out_of_time() else "completed")
+        if self.profile:  # the anytime picture: incumbent and bound against time
+            profile += [[at - t0, what, v / self._model_scale] for at, what, v in self._events]
+            extras["profile"] = [[round(a, 4), w, v] for a, w, v in sorted(profile)]
         if self._first_solution_at is not None:  # CP-SAT's own first incumbent, from the solve's start
             extras["first_solution_s"] = self._first_solution_at - t0
         if self.log_path is not None:
@@ -307,6 +342,8 @@ class CpSatSolver(Solver):
             return make_solution(inst, self.name, None, status="unknown",
                                  wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
         obj = evaluate(inst, seq).total
+        if self._lower is not None:
+            bound = self._lower if bound is None else max(bound, self._lower)
         if bound is not None:
             bound = min(bound, obj)
             extras["bound"] = bound
@@ -329,7 +366,10 @@ class CpSatSolver(Solver):
                          stop.kind == "work", seed, self.log_path is not None)
         if self.log_path is not None:
             solver.log_callback = log_lines.append
-        first = _FirstSolution()
+        events = self._events if self.profile else None
+        if events is not None:
+            solver.best_bound_callback = lambda b: events.append((time.perf_counter(), "bound", b))
+        first = _FirstSolution(events)
         code = _solve_interruptibly(solver, model, first)
         if first.at is not None and self._first_solution_at is None:
             self._first_solution_at = first.at
@@ -349,6 +389,7 @@ class CpSatSolver(Solver):
     def _solve_circuit(self, inst: Instance, cap, warm, tracker, seed, log_lines):
         self._dtime_used = 0.0
         mod = _Model(inst, self.scale, cap, tracker.deadline)
+        self._model_scale = mod.scale
         m = mod.m
         nodes = [inst.home, *mod.beams]
         x: dict[tuple[int, int], cp_model.IntVar] = {}
@@ -373,7 +414,7 @@ class CpSatSolver(Solver):
                     for k in (i, j):
                         if k != inst.home:
                             m.add(lit + x[j, i] <= mod.y[k])
-        m.minimize(sum(mod.obj))
+        mod.minimize(self._lower)
         _check(mod.deadline)
         if warm is not None:
             chosen = set(warm)
@@ -405,6 +446,7 @@ class CpSatSolver(Solver):
     def _solve_lazy(self, inst: Instance, cap, warm, tracker, seed, log_lines):
         self._dtime_used = 0.0
         mod = _Model(inst, self.scale, cap, tracker.deadline)
+        self._model_scale = mod.scale
         m = mod.m
         home = inst.home
         end = inst.n_nodes  # dummy end node of open paths
@@ -433,7 +475,7 @@ class CpSatSolver(Solver):
         m.add(sum(incident.get(home, [])) == 2)
         if not inst.return_home:
             m.add(sum(incident[end]) == 2)
-        m.minimize(sum(mod.obj))
+        mod.minimize(self._lower)
 
         def hint_from(values: dict[tuple[int, int], int], chosen: set[int]) -> None:
             m.clear_hints()

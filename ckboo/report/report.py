@@ -165,15 +165,17 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "r
 
 
 def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
-    header = ["Method", "Obj.", "Exec. time (s)", "Arm distance (mm)", "Time (min)", "Status",
-              "paper Obj.", "paper exec. (s)", "paper arm (mm)", "paper time (min)"]
+    header = ["Method", "Obj.", "Proven gap", "Exec. time (s)", "Arm distance (mm)", "Time (min)",
+              "Status", "paper Obj.", "paper exec. (s)", "paper arm (mm)", "paper time (min)"]
     rows = []
     for _, r in _rows(df, instance).iterrows():
         pname = paper_name(r["solver"]) if isinstance(r.get("solver"), str) else None
         p = paper.table1(instance, pname) or {}
         status = r["status"] + (f": {r['error']}" if isinstance(r["error"], str) and r["error"] else "")
         rows.append([f"{r['method']}" + (f" ({pname})" if pname else ""),
-                     fmt_number(r["objective"], ".3f"), fmt_number(r["exec_time_s"], ".3f"),
+                     fmt_number(r["objective"], ".3f"),
+                     fmt_number(100 * r["gap"], ".1f", "–") + (" %" if pd.notna(r.get("gap")) else ""),
+                     fmt_number(r["exec_time_s"], ".3f"),
                      fmt_number(r["arm_distance_mm"], ",.0f"),
                      fmt_number(r["treatment_time_min"], ".1f"), status,
                      fmt_number(p.get("objective"), ".2f", "–"), fmt_number(p.get("exec_time_s"), ".2f", "–"),
@@ -351,9 +353,17 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
         ex_gap = _value(df, inst, _exact(), "gap")
         bound = _value(df, inst, _exact(), "bound")
-        L += ["Derived: treatment time and objective relative to the clinical path and the exact "
+        rows = _rows(df, inst)
+        src = next((str(v) for v in rows.get("bound_source", pd.Series(dtype=str)) if isinstance(v, str)),
+                   "none")
+        L += [f"Proven gap: each row's objective against the best certified lower bound on this "
+              f"instance, {fmt_number(bound, '.3f')}, from {src} (`qcr`: the convex "
+              "reformulation bound of `ckboo/bounds.py`, recomputable from the instance file; a "
+              "solver name: the bound that solver proved in this run). `routing` (OR-Tools) "
+              "cannot see the spread term; its row is scored with the full objective.", "",
+              "Derived: treatment time and objective relative to the clinical path and the exact "
               "solver (negative = shorter/lower). Exact solver's proven gap: "
-              f"{fmt_number(100 * ex_gap, '.1f')} % (bound {fmt_number(bound, '.3f')}).", ""]
+              f"{fmt_number(100 * ex_gap, '.1f')} %.", ""]
         L += derived_md(df, inst) + [""]
     L += ["## Table 2: dose-volume parameters", ""]
     if t2 is None or not len(t2):

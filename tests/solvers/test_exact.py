@@ -149,3 +149,16 @@ def test_work_budget_is_deterministic_for_any_worker_count():
     runs = [make_solver("cpsat", workers=w).solve(inst, stop, 0) for w in (1, 2, 2)]
     assert {(r.sequence, r.extras["bound"]) for r in runs} == {(runs[0].sequence, runs[0].extras["bound"])}
     assert runs[0].extras["search"] == "interleaved"
+
+
+def test_anytime_profile_records_the_certified_bound_then_cpsat_progress():
+    from ckboo.bounds import instance_bound
+
+    inst = random_instance(4, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+    sol = make_solver("cpsat", profile=True).solve(inst, Stop(time_limit_s=5.0), 0)
+    prof = sol.extras["profile"]
+    times = [t for t, _, _ in prof]
+    assert times == sorted(times) and {w for _, w, _ in prof} == {"incumbent", "bound"}
+    first_bound = next(v for _, w, v in prof if w == "bound")
+    assert first_bound == instance_bound(inst).value
+    assert max(v for _, w, v in prof if w == "bound") <= sol.objective + 1e-6

@@ -1,0 +1,131 @@
+"""Anytime profile of the exact solver: incumbent and proven lower bound against time.
+
+A timing study (wall-clock limits, as the issue asks): ``cpsat`` with ``profile=True`` on the
+three patients and the first validation instances, through the one runner and a job store
+(``results/bench/bounds/jobs``: an interrupted run resumes). Writes
+
+- ``results/bench/bounds.csv``: one row per event (seconds since the solve started, the best
+  incumbent and the best bound so far, both in objective units, and the proven gap);
+- ``results/bench/bounds_summary.csv``: gap at 10 / 60 / 600 s per instance;
+- ``results/bench/bounds.png``: the picture a Gurobi user expects, one panel per instance.
+
+The first bound event is the certified QCR/combinatorial bound (``ckboo/bounds.py``), which
+CP-SAT receives as an objective cut; later ones are CP-SAT's own.
+
+    python scripts/bench_bounds.py --patients-limit 600 --validation 10 --validation-limit 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from ckboo.atomic import write_text_atomic  # noqa: E402
+from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
+from ckboo.instance import load_instance  # noqa: E402
+from ckboo.jobstore import JobStore  # noqa: E402
+from ckboo.paths import INSTANCES_DIR, RESULTS_DIR  # noqa: E402
+from ckboo.report.figures import save_figure  # noqa: E402
+from ckboo.stop import Stop  # noqa: E402
+
+OUT = RESULTS_DIR / "bench"
+CHECKPOINTS_S = (10.0, 60.0, 600.0)
+
+
+def profile_rows(name: str, limit: float, events: list) -> list[dict]:
+    rows, inc, bnd = [], math.inf, -math.inf
+    for t, what, v in events:
+        if what == "incumbent":
+            inc = min(inc, v)
+        else:
+            bnd = max(bnd, v)
+        gap = (inc - bnd) / inc if math.isfinite(inc) and math.isfinite(bnd) else math.nan
+        rows.append({"instance": name, "time_limit_s": limit, "t_s": t, "event": what,
+                     "value": v, "incumbent": inc, "bound": bnd, "gap": max(0.0, gap)
+                     if not math.isnan(gap) else gap})
+    return rows
+
+
+def plot(df: pd.DataFrame, summary: pd.DataFrame, path: Path) -> Path:
+    """One panel per instance: best incumbent and best bound against time, each carried to
+    the run's time limit (the last event is where the search stopped improving, not where it
+    stopped)."""
+    limits = dict(zip(summary["instance"], summary["time_limit_s"], strict=True))
+    names = list(dict.fromkeys(df["instance"]))
+    cols = min(4, len(names))
+    n_rows = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(4 * cols, 3 * n_rows), squeeze=False)
+    for ax, name in zip(axes.flat, names, strict=False):
+        ev = df[df["instance"] == name]
+        end = float(limits.get(name, ev["t_s"].max()))
+        t = [*ev["t_s"], end]
+        ax.step(t, [*ev["incumbent"], ev["incumbent"].iloc[-1]], where="post", label="incumbent")
+        ax.step(t, [*ev["bound"], ev["bound"].iloc[-1]], where="post", label="proven bound")
+        ax.set_xscale("log")
+        ax.set_xlim(1.0, end)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.set_title(f"{name}: gap {100 * ev['gap'].iloc[-1]:.1f} % at {end:g} s", fontsize=9)
+        ax.set_xlabel("seconds (log)")
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--patients-limit", type=float, default=600.0)
+    ap.add_argument("--validation", type=int, default=10, help="how many validation instances")
+    ap.add_argument("--validation-limit", type=float, default=60.0)
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--plot-only", action="store_true", help="redraw bounds.png from the CSVs")
+    a = ap.parse_args(argv)
+    if a.plot_only:
+        plot(pd.read_csv(a.out / "bounds.csv"), pd.read_csv(a.out / "bounds_summary.csv"),
+             a.out / "bounds.png")
+        return 0
+    groups = [(sorted((INSTANCES_DIR / "patients").glob("*.json")), a.patients_limit),
+              (sorted((INSTANCES_DIR / "validation").glob("val-*.json"))[: a.validation],
+               a.validation_limit)]
+    store = JobStore(a.out / "bounds")
+    rows, final = [], []
+    for paths, limit in groups:
+        if not paths:
+            continue
+        items = [LoadedInstance(p, load_instance(p)) for p in paths]
+        spec = SolverSpec("cpsat", params={"profile": True}, stops=(Stop(time_limit_s=limit),))
+        res = run(make_jobs(items, [spec], (0,)), store=store, desc=f"cpsat {limit:g} s")
+        for job, out in res.pairs():
+            sol = out.solution
+            if sol is None:
+                continue
+            rows += profile_rows(job.instance.name, limit, sol.extras.get("profile", []))
+            final.append({"instance": job.instance.name, "time_limit_s": limit,
+                          "objective": sol.objective, "bound": sol.extras.get("bound", math.nan),
+                          "gap": sol.extras.get("gap", math.nan), "status": sol.status})
+    df = pd.DataFrame(rows)
+    write_text_atomic(a.out / "bounds.csv", df.to_csv(index=False, float_format="%.6g"))
+    summary = []
+    for r in final:
+        ev = df[df["instance"] == r["instance"]]
+        at = {f"gap_{int(c)}s": float(ev[ev["t_s"] <= c]["gap"].iloc[-1]) if (ev["t_s"] <= c).any()
+              else math.nan for c in CHECKPOINTS_S if c <= r["time_limit_s"]}
+        summary.append({**r, **at})
+    sm = pd.DataFrame(summary)
+    write_text_atomic(a.out / "bounds_summary.csv", sm.to_csv(index=False, float_format="%.6g"))
+    plot(df, sm, a.out / "bounds.png")
+    print(sm.to_string(index=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,104 @@
+"""``routing``: the peer a user would reach for, OR-Tools' vehicle-routing library.
+
+One vehicle leaves home; one disjunction over the beam nodes with cardinality N and a negative
+penalty (OR-Tools: mandatory, so exactly N are visited); each beam's dose score is folded into
+the cost of every arc into it; forbidden edges are removed from the successor domains; open
+paths make the arcs back into home free. Cheapest-arc first solution, then guided local
+search.
+
+**It cannot see the spread term**: the routing model's costs are per arc, and the spread
+penalty K / (1 - cos a_ab) is a function of every pair of chosen beams. Its sequence is scored
+by the one evaluator with the full objective, so its row shows what a general routing engine
+gives on this problem, spread included, against ILS and the DQN (README, report).
+
+Budgets: a work budget ``Stop(max_iterations=k)`` is OR-Tools' ``solution_limit`` (the search
+stops after k solutions; single-threaded, so the same k gives the same sequence on any machine);
+a wall limit is its ``time_limit``. Costs are scaled to integers by 10^6 per objective unit.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ckboo.instance import Instance
+from ckboo.registry import Solver, checked_float, register
+from ckboo.solution import Solution, make_solution
+from ckboo.stop import Stop
+
+SCALE = 1e6
+DEFAULT_STOP = Stop(max_iterations=100)
+
+
+@register
+class OrToolsRouting(Solver):
+    """Default budget: 100 solutions of guided local search, about 5 s on patient1 on this 2-core
+    machine, as long as ``ils`` (2,000 took 88 s and improved the objective by 0.7 %)."""
+
+    name = "routing"
+    role = "heuristic"
+    color = "tab:gray"
+    default_stop = DEFAULT_STOP
+
+    def __init__(self, scale: float = SCALE) -> None:
+        self.scale = checked_float(self.name, "scale", scale, 1.0, 1e9)
+
+    def solve(self, instance: Instance, stop: Stop = DEFAULT_STOP, seed: int = 0) -> Solution:
+        from google.protobuf.duration_pb2 import Duration
+        from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+
+        t0 = time.perf_counter()
+        inst = instance
+        if inst.infeasibility:
+            return make_solution(inst, self.name, None, status="infeasible",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={"reason": inst.infeasibility})
+        n, home = inst.n_nodes, inst.home
+        manager = pywrapcp.RoutingIndexManager(n, 1, home)
+        model = pywrapcp.RoutingModel(manager)
+        dist, f = inst.dist, inst.beam_score
+
+        def arc_cost(i_index: int, j_index: int) -> int:
+            i, j = manager.IndexToNode(i_index), manager.IndexToNode(j_index)
+            if j == home:
+                return 0 if not inst.return_home else int(round(dist[i, j] * self.scale))
+            return int(round((dist[i, j] + f[j]) * self.scale))
+
+        transit = model.RegisterTransitCallback(arc_cost)
+        model.SetArcCostEvaluatorOfAllVehicles(transit)
+        beams = [manager.NodeToIndex(int(b)) for b in inst.beam_nodes]
+        model.AddDisjunction(beams, -1, inst.n_beams)  # negative penalty: exactly N visited
+        for i, j in inst.forbidden:
+            for a, b in ((i, j), (j, i)):
+                if b == home and not inst.return_home:
+                    continue  # the fictitious closing arc of an open path
+                ia = manager.NodeToIndex(a)
+                jb = model.End(0) if b == home else manager.NodeToIndex(b)
+                if ia >= 0 and not model.IsEnd(ia):
+                    model.NextVar(ia).RemoveValue(jb)
+        params = pywrapcp.DefaultRoutingSearchParameters()
+        params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
+        params.local_search_metaheuristic = (
+            routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
+        if stop.max_iterations is not None:
+            params.solution_limit = int(stop.max_iterations)
+        left = stop.time_limit_s
+        if left is not None:
+            left -= time.perf_counter() - t0  # building the model counts
+            params.time_limit.CopyFrom(Duration(seconds=int(max(0.0, left)),
+                                                nanos=int(1e9 * (max(0.0, left) % 1))))
+        assignment = model.SolveWithParameters(params)
+        extras = {"status": int(model.status()), "objective_units": None, "sees_spread": False}
+        if assignment is None:
+            return make_solution(inst, self.name, None, status="unknown",
+                                 wall_time_s=time.perf_counter() - t0, seed=seed,
+                                 extras={**extras, "reason": "OR-Tools routing found no route "
+                                                             "within its limits"})
+        seq, index = [], model.Start(0)
+        while not model.IsEnd(index):
+            index = assignment.Value(model.NextVar(index))
+            if not model.IsEnd(index):
+                seq.append(manager.IndexToNode(index))
+        extras["objective_units"] = assignment.ObjectiveValue()
+        extras["routing_objective"] = assignment.ObjectiveValue() / self.scale  # travel + dose
+        return make_solution(inst, self.name, seq, status="feasible",
+                             wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)

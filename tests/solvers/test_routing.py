@@ -1,0 +1,52 @@
+"""The OR-Tools routing peer: a valid sequence scored by the one evaluator, deterministic under
+its work budget, forbidden edges and open paths respected, blind to the spread term."""
+
+from __future__ import annotations
+
+import pytest
+
+import solvers  # noqa: F401  (registers every solver)
+from ckboo.generator import GeneratorConfig, random_instance
+from ckboo.objective import evaluate
+from ckboo.registry import make_solver
+from ckboo.stop import Stop
+
+
+@pytest.fixture(scope="module")
+def inst():
+    return random_instance(5, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+
+
+def test_visits_exactly_n_beams_and_is_scored_with_the_full_objective(inst):
+    sol = make_solver("routing").solve(inst, Stop(max_iterations=30))
+    assert sol.status == "feasible" and len(set(sol.sequence)) == inst.n_beams
+    b = evaluate(inst, sol.sequence)
+    assert sol.objective == b.total and b.spread > 0
+    # what it optimized is travel + dose only: its own objective omits the spread term
+    assert sol.extras["routing_objective"] == pytest.approx(b.distance + b.dose, abs=1e-4)
+    assert sol.extras["sees_spread"] is False
+
+
+def test_work_budget_is_deterministic(inst):
+    s = make_solver("routing")
+    assert s.solve(inst, Stop(max_iterations=30)).sequence == s.solve(inst, Stop(max_iterations=30)).sequence
+
+
+@pytest.mark.parametrize("return_home", [True, False])
+def test_forbidden_edges_and_open_paths(inst, return_home):
+    home = inst.home
+    forbidden = [[home, int(b)] for b in inst.beam_nodes[:10]] + [[1, 2], [3, 4]]
+    case = inst.with_changes(forbidden=forbidden, return_home=return_home)
+    sol = make_solver("routing").solve(case, Stop(max_iterations=30))
+    assert sol.status == "feasible" and evaluate(case, sol.sequence).feasible
+    assert sol.sequence[0] not in set(inst.beam_nodes[:10].tolist())
+    if return_home:
+        assert sol.sequence[-1] not in set(inst.beam_nodes[:10].tolist())
+
+
+def test_wall_limit_counts_model_building(inst):
+    import time
+
+    t0 = time.perf_counter()
+    sol = make_solver("routing").solve(inst, Stop(time_limit_s=0.5))
+    assert time.perf_counter() - t0 <= 0.5 * 1.1 + 0.3 and sol.status in ("feasible", "unknown")
