@@ -16,8 +16,8 @@ matrices, no solver:
   0.83 on patient1), so little is lost there; where nearly coincident nodes make it far from
   PSD, the penalties are capped first (see :func:`qcr_bound`). Measured on the patients:
   10.135 / 11.763 / 11.356 against CP-SAT's own bound of 9.282 / 10.905 / 10.004 at its
-  default budget; on val-000..009 6.98-7.88 against CP-SAT's 7.34-8.70 after 600 s; 0.3-0.8 s
-  per 100-node instance.
+  default budget; on val-000..009 6.98-7.88 against CP-SAT's 7.34-8.70 after 600 s; 0.1 s
+  per 100-node instance, idle.
 
 The convex problem is solved by accelerated projected gradient (FISTA) in numpy; the bound
 reported is not the solver's objective but the Frank-Wolfe dual value at its last iterate,
@@ -144,15 +144,18 @@ def _project(v: np.ndarray, upper: np.ndarray, total: float) -> np.ndarray:
     return out
 
 
-def _qcr_value(p: _Parts, N: int, mu: np.ndarray, iterations: int, deadline: float | None = None
+def _qcr_value(p: _Parts, N: int, iterations: int, deadline: float | None
                ) -> tuple[float, float, float]:
-    """(certified value, primal value, magnitude of the terms) of the QCR relaxation with the
-    diagonal shift ``mu`` (S + diag(mu) must be positive semidefinite)."""
+    """(certified value, primal value, magnitude of the terms) of the QCR relaxation of ``p``
+    with the smallest uniform shift mu that makes S + mu I PSD, plus a margin that keeps it so
+    under rounding."""
+    eig = np.linalg.eigvalsh(p.S)
+    lam_min, lam_max = float(eig[0]), float(eig[-1])
+    mu = max(0.0, -lam_min) + 1e-9 * max(1.0, abs(lam_max), abs(lam_min))
     upper = p.usable.astype(float)
-    Q = p.S + np.diag(mu)
-    lam_max = float(np.linalg.eigvalsh(Q)[-1])
+    Q = p.S + mu * np.eye(len(p.beams))
     c = p.f + p.legs - 0.5 * mu
-    L = max(lam_max, 1e-12)
+    L = max(lam_max + mu, 1e-12)  # the gradient's Lipschitz constant: FISTA's step is 1 / L
 
     def g(y: np.ndarray) -> float:
         return float(0.5 * y @ Q @ y + c @ y)
@@ -196,23 +199,24 @@ def qcr_bound(inst: Instance, iterations: int = QCR_ITERATIONS, deadline: float 
     p, N = _parts(inst), inst.n_beams
     positive = p.S[p.S > 0]
     caps = sorted({float(np.quantile(positive, q)) for q in CAP_QUANTILES}) if positive.size else [0.0]
-    best: tuple[float, float, float, float] = (-math.inf, 0.0, 0.0, 0.0)  # value, cap, primal, mag
-    for k, cap in enumerate([*caps, None]):
-        if deadline is not None and time.perf_counter() >= deadline and k > 0:
+
+    def run(cap: float, its: int) -> tuple[float, float, float]:
+        return _qcr_value(replace(p, S=np.minimum(p.S, cap)), N, its, deadline)
+
+    def out_of_time() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    best = (-math.inf, caps[0], 0.0, 0.0)  # value, cap, primal, magnitude
+    for k, cap in enumerate(caps if len(caps) > 1 else []):  # short trials pick the cap
+        if k > 0 and out_of_time():
             break
-        if cap is None:  # the final, longer run on the best cap
-            cap, its = best[1], iterations
-        else:
-            its = CAP_TRIAL_ITERATIONS if len(caps) > 1 else iterations
-            if len(caps) == 1 and k > 0:
-                break
-        S = np.minimum(p.S, cap)
-        eig = np.linalg.eigvalsh(S)
-        margin = 1e-9 * max(1.0, abs(float(eig[-1])), abs(float(eig[0])))
-        mu = np.full(len(p.beams), max(0.0, -float(eig[0])) + margin)
-        v, primal, magnitude = _qcr_value(replace(p, S=S), N, mu, its, deadline)
+        v, primal, magnitude = run(cap, CAP_TRIAL_ITERATIONS)
         if v > best[0]:
             best = (v, cap, primal, magnitude)
+    if not (math.isfinite(best[0]) and out_of_time()):  # the full run on the best cap
+        v, primal, magnitude = run(best[1], iterations)
+        if v > best[0]:
+            best = (v, best[1], primal, magnitude)
     v, cap, primal, magnitude = best
     return Bound(_floor(v + p.offset, magnitude), "qcr",
                  {"cap": cap, "primal": primal + p.offset, "iterations": iterations})
