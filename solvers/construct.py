@@ -29,15 +29,10 @@ class SearchLimitReached(Exception):
     """The node or time budget ran out before a feasible sequence was found."""
 
 
-def quick_infeasibility(instance: Instance) -> str | None:
-    """A cheap proof of infeasibility, or None when none is found (not a proof of feasibility)."""
-    return instance.infeasibility
-
-
 def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 200_000,
                    deadline: float | None = None) -> list[int]:
     """Depth-first construction; the first feasible sequence in ``rank`` order is returned."""
-    reason = quick_infeasibility(instance)
+    reason = instance.infeasibility  # a cheap proof (ckboo/feasibility.py), else None
     if reason:
         raise NoFeasiblePath(reason)
     allowed, home, n_beams = instance.allowed, instance.home, instance.n_beams

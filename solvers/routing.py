@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from ckboo.instance import Instance
 from ckboo.registry import Solver, checked_float, register
 from ckboo.solution import Solution, make_solution
@@ -31,12 +33,14 @@ DEFAULT_STOP = Stop(max_iterations=100)
 
 @register
 class OrToolsRouting(Solver):
-    """Default budget: 100 solutions of guided local search, about 5 s on patient1 on this 2-core
-    machine, as long as ``ils`` (2,000 took 88 s and improved the objective by 0.7 %)."""
+    """Default budget: 100 solutions of guided local search, 1.8-3.2 s on the patients on this
+    2-core machine, idle, about as long as ``ils`` (2,000 took 88 s under load and improved the
+    objective by 0.7 %). A stop must bound the search: ``max_iterations`` or ``time_limit_s``
+    (``max_stall`` and ``deterministic_time`` have no routing equivalent and are refused)."""
 
     name = "routing"
     role = "heuristic"
-    color = "tab:gray"
+    color = "tab:pink"
     default_stop = DEFAULT_STOP
 
     def __init__(self, scale: float = SCALE) -> None:
@@ -48,6 +52,12 @@ class OrToolsRouting(Solver):
 
         t0 = time.perf_counter()
         inst = instance
+        if stop.max_stall is not None or stop.deterministic_time is not None:
+            raise ValueError(f"routing: stop {stop.label()} has no OR-Tools routing equivalent; "
+                             "give max_iterations (its solution_limit) or time_limit_s")
+        if stop.max_iterations is None and stop.time_limit_s is None:
+            raise ValueError("routing: the stop gives no limit, and guided local search never "
+                             "ends on its own; give max_iterations or time_limit_s")
         if inst.infeasibility:
             return make_solution(inst, self.name, None, status="infeasible",
                                  wall_time_s=time.perf_counter() - t0, seed=seed,
@@ -55,13 +65,13 @@ class OrToolsRouting(Solver):
         n, home = inst.n_nodes, inst.home
         manager = pywrapcp.RoutingIndexManager(n, 1, home)
         model = pywrapcp.RoutingModel(manager)
-        dist, f = inst.dist, inst.beam_score
+        # arc i -> j costs the leg plus j's dose score; the leg into home is free on open paths
+        cost = np.rint((inst.dist + inst.beam_score[None, :]) * self.scale)
+        cost[:, home] = 0.0 if not inst.return_home else np.rint(inst.dist[:, home] * self.scale)
+        cost_rows = cost.astype(np.int64).tolist()  # plain ints: the callback runs per arc look-up
 
         def arc_cost(i_index: int, j_index: int) -> int:
-            i, j = manager.IndexToNode(i_index), manager.IndexToNode(j_index)
-            if j == home:
-                return 0 if not inst.return_home else int(round(dist[i, j] * self.scale))
-            return int(round((dist[i, j] + f[j]) * self.scale))
+            return cost_rows[manager.IndexToNode(i_index)][manager.IndexToNode(j_index)]
 
         transit = model.RegisterTransitCallback(arc_cost)
         model.SetArcCostEvaluatorOfAllVehicles(transit)

@@ -50,3 +50,9 @@ def test_wall_limit_counts_model_building(inst):
     t0 = time.perf_counter()
     sol = make_solver("routing").solve(inst, Stop(time_limit_s=0.5))
     assert time.perf_counter() - t0 <= 0.5 * 1.1 + 0.3 and sol.status in ("feasible", "unknown")
+
+
+@pytest.mark.parametrize("stop", [Stop(max_stall=5), Stop(deterministic_time=1.0), Stop()])
+def test_a_stop_it_cannot_honour_is_refused_by_name(inst, stop):
+    with pytest.raises(ValueError, match="routing: "):
+        make_solver("routing").solve(inst, stop)
