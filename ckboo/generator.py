@@ -17,7 +17,8 @@ deviation = 0.5 x value), clipped at 5 % of the clean value so that doses stay p
 
 The default source, :class:`PatientFeatureSource`, is the paper's: each node's clean doses are
 the per-structure features of one beam drawn at random from the pooled beams of the three
-phantom patients (``instances/patients``). :class:`ParametricDoseSource` is a geometric
+phantom patients of the dose pool (``instances/pool``: the patient files the committed instance
+sets were drawn from; see :data:`ckboo.paths.POOL_DIR`). :class:`ParametricDoseSource` is a geometric
 stand-in (a random lung layout per instance; an organ's dose is high when the beam enters
 through it, lower when it exits through it). The wider family of distributions the learned
 solvers train on, and the held-out generalization suite, are :mod:`ckboo.family`.
@@ -40,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ckboo.instance import FORMAT, Instance, load_instance, save_instance
-from ckboo.paths import PATIENTS_DIR
+from ckboo.paths import POOL_DIR
 from ckboo.planning.nodes import cap_directions
 
 DEFAULT_K = 0.002
@@ -120,11 +121,12 @@ class PatientFeatureSource:
     roles: dict[str, dict[str, float | str]]
 
     @classmethod
-    def from_dir(cls, patients_dir: Path = PATIENTS_DIR) -> PatientFeatureSource:
+    def from_dir(cls, patients_dir: Path = POOL_DIR) -> PatientFeatureSource:
         files = sorted(Path(patients_dir).glob("*.json"))
         if not files:
-            raise FileNotFoundError(f"no patient instance files in {patients_dir}; build them with "
-                                    "'python -m ckboo.planning.patients --write'")
+            raise FileNotFoundError(f"no patient instance files in {patients_dir}; copy them there "
+                                    "from instances/patients ('python -m ckboo.planning.patients "
+                                    "--write' builds those)")
         insts = [load_instance(f) for f in files]
         names = list(insts[0].structures)
         for inst in insts[1:]:

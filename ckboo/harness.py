@@ -40,7 +40,8 @@ from ckboo.treatment_time import DEFAULT_TIME_MODEL, TreatmentTimeModel
 
 TABLE1_COLUMNS = [
     "instance", "method", "objective", "distance_term", "dose_term", "spread_term",
-    "exec_time_s", "arm_distance_mm", "treatment_time_min", "n_beams", "n_nodes_visited",
+    "exec_time_s", "arm_distance_mm", "treatment_time_min", "treatment_time_mu_min", "n_beams",
+    "n_nodes_visited",
     "sequence", "status", "seed", "bound", "gap", "bound_source", "mu_per_fraction", "time_limit_s",
     "instance_file", "error", "extras", "solver", "params", "stop", "budget_kind",
 ]
@@ -324,11 +325,13 @@ def _row(job: Job, out: JobOutcome, mu: float | None, time_model: TreatmentTimeM
             row[key] = float(sol.extras[key])
     if sol.breakdown is not None:
         b = sol.breakdown
+        # like-for-like with the paper: its fitted fixed part, beam-on included, unchanged
         row.update(arm_distance_mm=b.arm_distance_mm, n_nodes_visited=b.n_nodes,
-                   treatment_time_min=time_model.minutes(b.arm_distance_mm, b.n_nodes,
-                                                         monitor_units=mu))
-        if mu is not None:
+                   treatment_time_min=time_model.minutes(b.arm_distance_mm, b.n_nodes))
+        if mu is not None:  # ours: the fixed part's beam-on share replaced by this plan's MU
             row["mu_per_fraction"] = mu
+            row["treatment_time_mu_min"] = time_model.minutes(b.arm_distance_mm, b.n_nodes,
+                                                              monitor_units=mu)
         if out.optimizes:
             row.update(objective=b.total, distance_term=b.distance, dose_term=b.dose,
                        spread_term=b.spread)
@@ -353,7 +356,7 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
     """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
     MU of each plan (for the treatment time), one error per failed patient, the figures."""
     from ckboo.planning import plan_quality as pq
-    from ckboo.report.plan_figures import plot_dose_wash, plot_dvh
+    from ckboo.report.plan_figures import plot_anatomy_beams, plot_dose_wash, plot_dvh
 
     t2, checks, figures = [], [], []
     errors: dict[str, str] = {}
@@ -379,6 +382,8 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
         checks += pq.check_rows(pp)
         figures.append(plot_dvh(pp, Path(out_dir)))
         best = _dose_wash_method(list(pp.plans))
+        if best is not None:
+            figures.append(plot_anatomy_beams(pp, best, Path(out_dir)))
         if best is not None and pp.full_plan() is not None:
             figures.append(plot_dose_wash(pp, best, Path(out_dir)))
     return PlanQuality(pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),

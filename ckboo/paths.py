@@ -5,6 +5,10 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 INSTANCES_DIR = REPO_ROOT / "instances"
 PATIENTS_DIR = INSTANCES_DIR / "patients"
+# The generator's dose pool: the patient instance files the fixed instance sets were drawn from.
+# It is the patients of engine pb-1 until the sets are regenerated from the current patients
+# (issue 15's last step), so that the committed sets keep regenerating bit for bit meanwhile.
+POOL_DIR = INSTANCES_DIR / "pool"
 RESULTS_DIR = REPO_ROOT / "results"
 
 

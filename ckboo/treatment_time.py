@@ -4,9 +4,16 @@ Calibrated on the paper's Table 1 (15 rows: method, nodes visited, arm distance 
 treatment time in minutes for three CHUM lung patients). A least-squares fit with one fixed
 part per patient and a shared speed and per-node overhead gives 20.0 mm/s, 5.85 s per node and
 fixed parts of 28.2, 29.7 and 23.6 min (RMS residual 1.3 min; :func:`fit_paper_table1`
-reproduces it and a test checks it). The fixed part is set-up plus beam-on time; once a plan's
-monitor units are known, beam-on = MU / dose rate (1000 MU/min on CyberKnife) replaces the
-default beam-on share.
+reproduces it and a test checks it). The fixed part is set-up plus beam-on time.
+
+Two times per plan, both in Table 1:
+
+- ``treatment_time_min``, the headline: the paper-fit model unchanged (its fixed part, with the
+  paper's own beam-on inside it). It is like-for-like with the paper's Table 1, so its reductions
+  against the clinical path compare with the paper's 33-40 % on equal terms.
+- ``treatment_time_mu_min``: the fixed part's assumed beam-on share (``default_beam_on_min``) is
+  replaced by this plan's MU / dose rate (1000 MU/min on CyberKnife). It depends on the FMO and
+  on that assumed share, so it is shown beside the headline, not instead of it.
 """
 
 from __future__ import annotations

@@ -77,9 +77,7 @@ def plot_patient(name: str, out: Path) -> list[Path]:
     # dose wash of one beam (the first beam node) on the axial slice
     dm = pat.dose
     cols = dm.columns_of([0])
-    dose = np.zeros(ph.density.size)
-    dose[pat.voxel_index] = dm.dose(np.ones(cols.size), cols)
-    dose = dose.reshape(ph.shape)
+    dose = np.nan_to_num(pat.dose_volume(dm.dose(np.ones(cols.size), cols)))
     # the axial slice nearest the beam's central axis plane: show the slice through iso
     fig, ax = plt.subplots(figsize=(7, 5))
     ax.imshow(ph.density[:, k[1], :].T, cmap="gray", origin="lower", extent=(*ext_x, *ext_z),

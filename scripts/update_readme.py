@@ -145,8 +145,8 @@ def main() -> None:
     if a.generalization is not None:
         from ckboo.report.report import generalization_md
 
-        text = replace_block(text, "generalization", "\n".join(generalization_md(a.generalization)),
-                             a.readme)
+        text = replace_block(text, "generalization",
+                             "\n".join(generalization_md(a.generalization, df)), a.readme)
     write_text_atomic(a.readme, text)
     print(f"updated {a.readme}")
 

@@ -93,3 +93,16 @@ def boom_solver(monkeypatch) -> str:
 
     monkeypatch.setitem(registry._REGISTRY, "boom", Boom)
     return "boom"
+
+
+@pytest.fixture(scope="session")
+def mini_patient(tmp_path_factory):
+    """A coarse (6 mm) copy of patient 1 with eight beam nodes: seconds, not minutes."""
+    from ckboo.planning.patients import PatientCase, load_patient
+    from ckboo.planning.phantom import PhantomSpec
+
+    spec = PhantomSpec(name="mini", tumor_center=(-88.0, 10.0, 20.0), tumor_radius_mm=15.0,
+                       spacing_mm=6.0, prescription_gy=60.0)
+    case = PatientCase(spec, n_beams_nodes=8, node_phase=0.3, n_beams=3)
+    return load_patient("mini", case=case, cache_dir=tmp_path_factory.mktemp("dose"),
+                        progress=False)

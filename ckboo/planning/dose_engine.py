@@ -1,31 +1,53 @@
 """Beamlet pencil-beam dose engine for 6 MV photons (numpy/scipy, vectorized per beam).
 
-For a voxel at axial distance t from the source (along the beam's central axis) and projected
-iso-plane coordinates (u, v) = lateral offsets x SAD / t, the dose from a beamlet covering the
-iso-plane rectangle [u0, u1] x [v0, v1] at 1 MU is
+For a voxel at axial distance t from the source (along the beam's central axis), radiological
+depth d and projected iso-plane coordinates (u, v) = lateral offsets x SAD / t, the dose at 1 MU
+of a beamlet covering the iso-plane rectangle [u0, u1] x [v0, v1] is
 
-    D = N0 (SAD / t)^2 T(d) [ P(u, v; sigma(rho)) + w_s P_beam(u, v; sigma_s) ] / (1 + w_s)
+    D = N0 (SAD / t)^2 T(d) [ P(u, v; sigma(rho)) + (d / 100 mm) sum_k w_k P_beam(u, v; s_k) ]
+        + L(r)
 
-- d: radiological depth (g/cm^2 as water-equivalent mm) from ray tracing through the density
-  grid: per beam, rays on a 3 mm beam's-eye-view lattice are sampled every 3 mm with trilinear
+- d: radiological depth (water-equivalent mm) from ray tracing through the density grid: per
+  beam, rays on a 4 mm beam's-eye-view lattice are sampled every 3 mm with trilinear
   interpolation and integrated; each voxel then interpolates its own depth in that ray bundle.
-- T(d) = (1 - exp(-d / b)) exp(-mu d): build-up with b = 3.5 mm (depth of maximum ~16 mm, the
-  published 6 MV d_max of 15 mm) and an effective attenuation mu = 0.0030 / mm, which gives
-  PDD(10 cm) = 66 % for a 10 x 10 cm field at 100 cm SSD (BJR Supplement 25, 6 MV: 66.7 %);
-  the narrow-beam coefficient (NIST XCOM mu/rho at the 6 MV mean energy ~2 MeV: 0.049 cm^2/g)
-  is higher because the effective value folds in the scatter build-up with depth.
+- T(d) = (1 - exp(-d / b)) exp(-mu d): build-up (b = 3.5 mm, depth of maximum ~15 mm, the
+  published 6 MV d_max) times the primary attenuation mu = 0.0052 / mm.
 - P: the beamlet's lateral profile, a rectangle blurred by a Gaussian (a product of erf
-  differences) with sigma = 3.0 mm in water (80-20 % penumbra 1.68 sigma = 5 mm, typical for
-  6 MV small fields) growing as rho^-1/2 in low density (lateral electron disequilibrium in
-  lung), evaluated up to ``primary_cutoff_mm`` beyond the beamlet's edge.
-- Scatter: two low-weight broad Gaussians of the beam's whole aperture (w = 0.12 at
-  sigma = 20 mm and w = 0.05 at sigma = 80 mm, evaluated up to 200 mm from the field), so that
-  organs off the beam axis receive a realistic low dose (about 1-3 % of the axis dose at 3-5 cm
-  from the field edge, a few tenths of a percent at 10 cm). It is computed once per beam and
-  shared equally by the beam's beamlets (a rank-one term per beam: the scatter of a 5 cm field
-  barely changes with the fluence inside it). :class:`DoseMatrix` keeps it factored;
-  ``matrix()`` materializes it.
+  differences), sigma = sqrt(2.06^2 + (0.0256 d)^2) mm in water (the penumbra widens with
+  depth), growing as rho^-1/2 in low density (lateral electron disequilibrium in lung; down to
+  rho = 0.1), evaluated up to 4 local sigmas beyond the beamlet's edges, so the lung-widened
+  penumbra is not truncated.
+- Phantom scatter: two Gaussians of the beam's whole aperture, (w, s) = (0.169, 16.1 mm) and
+  (0.090, 40.0 mm), whose weight grows linearly with depth. This is what makes the depth dose
+  depend on field size: a small field keeps little of the scatter, so its dose falls faster
+  with depth. The scatter of a field barely changes with the fluence inside it, so it is
+  computed once per beam and shared by the beam's beamlets, a rank-one term per beam.
+  :class:`DoseMatrix` keeps it factored; ``matrix()`` materializes it.
+- L(r) = 0.00256 exp(-r / 382 mm) cGy per MU: head leakage and far scatter, with r the distance
+  from the field edge. It goes through the two CyberKnife peripheral-dose points of Petti et
+  al. 2006 (Med Phys 33, doi 10.1118/1.2198173): 0.16 % of MU at 18 cm and 0.04 % at
+  71 cm. It reaches every voxel and joins the rank-one per-beam term.
 - N0 makes 1 MU = 1 cGy at 800 mm SAD and 15 mm depth in water for a 60 mm field.
+
+``scripts/fit_beam_model.py`` fits mu, the two sigma constants and the scatter kernels to
+published 6 MV data with this engine in water, and prints the residuals:
+
+| quantity | data | source | model |
+|---|---:|---|---:|
+| PDD(10 cm), 2 x 2 cm, 100 cm SSD | 58.0 % | small-field 6 MV measurements (57-59 %) | 57.8 % |
+| PDD(10 cm), 5 x 5 cm | 62.9 % | BJR Supplement 25 (1996), 6 MV | 63.4 % |
+| PDD(10 cm), 10 x 10 cm | 66.7 % | BJR Supplement 25 | 66.3 % |
+| PDD(20 cm), 10 x 10 cm | 38.5 % | BJR Supplement 25 | 39.8 % |
+| 80-20 % penumbra, 5 x 5 cm, 10 cm deep | 6.5 mm | typical 6 MV commissioning data (6-7 mm) | 6.5 mm |
+| output factor, 10 mm cone / 60 mm | 0.893 | Kurup, J Med Phys 35:63 (2010) | 0.911 |
+| output factor, 7.5 mm cone | 0.83 | Kurup 2010 | 0.77 |
+| output factor, 5 mm cone | 0.67 | Kurup 2010 | 0.49 |
+
+``scripts/crosscheck_pyradplan.py`` compares the engine with pyRadPlan's independent pencil
+beam (results/bench/dose_crosscheck.csv and .png, discussed in the README).
+
+Below 10 mm a single Gaussian source cannot follow the measured output (source occlusion);
+the MLC fields of the patients are 30 mm and wider, so it does not enter the plans.
 """
 
 from __future__ import annotations
@@ -39,37 +61,64 @@ from scipy.special import erf
 
 SQRT2 = np.sqrt(2.0)
 
+# Published 6 MV data the constants are fitted to (sources in the module docstring):
+# (field side at the surface mm, depth mm, PDD % at 100 cm SSD)
+PUBLISHED_PDD: tuple[tuple[float, float, float], ...] = (
+    (20.0, 100.0, 58.0), (50.0, 100.0, 62.9), (100.0, 100.0, 66.7), (100.0, 200.0, 38.5))
+# (CyberKnife cone diameter mm, output factor relative to the 60 mm cone, 15 mm deep, 800 mm SAD)
+PUBLISHED_OUTPUT_FACTORS: tuple[tuple[float, float], ...] = ((10.0, 0.893), (7.5, 0.83), (5.0, 0.67))
+# (field side mm, depth mm, 80-20 % penumbra mm at 100 cm SSD): typical 6 MV linac
+# commissioning values (about 6-7 mm at 10 cm depth for fields of a few cm)
+PUBLISHED_PENUMBRA: tuple[tuple[float, float, float], ...] = ((50.0, 100.0, 6.5),)
+# (distance from the field edge mm, peripheral dose as a fraction of MU), Petti et al. 2006
+PUBLISHED_PERIPHERAL: tuple[tuple[float, float], ...] = ((180.0, 0.0016), (710.0, 0.0004))
+
 
 @dataclass(frozen=True)
 class BeamModel:
+    """6 MV beam constants; :mod:`scripts.fit_beam_model` fits the starred ones to the
+    published data listed in the module docstring (and prints the residuals)."""
+
     sad_mm: float = 800.0
-    mu_per_mm: float = 0.0030
+    mu_per_mm: float = 0.0052  # * primary attenuation
     buildup_mm: float = 3.5
-    sigma_water_mm: float = 3.0
+    sigma_water_mm: float = 2.06  # * primary lateral spread in water at the surface
+    sigma_depth_per_mm: float = 0.0256  # * its growth with depth: sqrt(s^2 + (k d)^2)
     density_exponent: float = 0.5
-    primary_cutoff_mm: float = 12.0
-    scatter: tuple[tuple[float, float], ...] = ((0.12, 20.0), (0.05, 80.0))  # (weight, sigma)
-    scatter_cutoff_mm: float = 200.0
+    primary_cutoff_sigmas: float = 4.0  # beyond a beamlet's edge, in local sigmas
+    min_local_density: float = 0.1  # sigma grows as rho^-1/2 down to this density
+    # * phantom scatter: (weight at 10 cm depth, sigma mm); the weight grows linearly with depth
+    scatter: tuple[tuple[float, float], ...] = ((0.169, 16.1), (0.090, 40.0))
+    scatter_ref_depth_mm: float = 100.0
+    scatter_cutoff_mm: float = 250.0
+    # head leakage and far scatter: A exp(-r / lambda) per MU, r = distance from the field edge
+    leakage_fraction: float = 0.00256
+    leakage_length_mm: float = 382.0
     ray_step_mm: float = 3.0
     ray_spacing_mm: float = 4.0
     ref_depth_mm: float = 15.0
     ref_field_mm: float = 60.0
 
     def depth_dose(self, d: np.ndarray) -> np.ndarray:
+        """Primary depth factor: build-up times attenuation."""
         return (1.0 - np.exp(-d / self.buildup_mm)) * np.exp(-self.mu_per_mm * d)
 
-    @property
-    def scatter_total(self) -> float:
-        return float(sum(w for w, _ in self.scatter))
+    def scatter_growth(self, d: np.ndarray) -> np.ndarray:
+        """Scatter-to-primary ratio per unit kernel weight: linear in depth."""
+        return np.asarray(d) / self.scatter_ref_depth_mm
+
+    def leakage(self, r_mm: np.ndarray) -> np.ndarray:
+        return self.leakage_fraction * np.exp(-np.maximum(r_mm, 0.0) / self.leakage_length_mm)
 
     @property
     def n0(self) -> float:
         """Output factor: 1 cGy per MU at the reference point (60 mm field, 15 mm deep)."""
         h = self.ref_field_mm / 2
         p = erf(h / (SQRT2 * self.sigma_water_mm)) ** 2
-        s = sum(w * erf(h / (SQRT2 * sig)) ** 2 for w, sig in self.scatter)
-        return float((1.0 + self.scatter_total)
-                     / (self.depth_dose(np.array(self.ref_depth_mm)) * (p + s)))
+        g = float(self.scatter_growth(np.array(self.ref_depth_mm)))
+        s = sum(w * g * erf(h / (SQRT2 * sig)) ** 2 for w, sig in self.scatter)
+        dd = float(self.depth_dose(np.array(self.ref_depth_mm)))
+        return float((1.0 - self.leakage_fraction) / (dd * (p + s)))
 
 
 @dataclass(frozen=True)
@@ -131,7 +180,9 @@ def radiological_depth(grid: DensityGrid, geom: BeamGeometry, t: np.ndarray, u: 
     ug = np.arange(u.min() - pad, u.max() + pad + lat, lat)
     vg = np.arange(v.min() - pad, v.max() + pad + lat, lat)
     dist_c = float(np.linalg.norm(grid.center - geom.source))
-    t0 = max(1.0, dist_c - grid.half_diagonal - step)
+    # samples at whole steps from the source, so the same ray samples the same points in any
+    # grid that contains them (a longer phantom changes a depth only where its tissue is)
+    t0 = max(step, step * np.floor((dist_c - grid.half_diagonal) / step))
     t_end = max(t.max(), t0) + step
     tg = np.arange(t0, t_end + step, step)
     U, V, T = np.meshgrid(ug, vg, tg, indexing="ij")
@@ -175,21 +226,28 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
               ) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
     """Dose per MU of one beam's beamlets at ``points``.
 
-    Returns the primary block (points x beamlets, CSC float32), and the beam's scatter dose
-    per MU of the whole aperture as (row indices, values) for points within its reach.
+    Returns the primary block (points x beamlets, CSC float32), and the beam's aperture-wide
+    dose per MU (phantom scatter of the whole aperture plus head leakage) as (row indices,
+    values); the leakage reaches every point in front of the source.
     """
     model = model or BeamModel()
     bl = geom.beamlets
     u0, u1, v0, v1 = bl[:, 0].min(), bl[:, 1].max(), bl[:, 2].min(), bl[:, 3].max()
     t, u, v = project(points, geom)
+    sad = geom.sad
+    ahead = np.flatnonzero(t > 0)
+    # leakage: distance from the aperture's bounding box, in physical mm at the point's plane
+    du = np.maximum.reduce([u0 - u[ahead], u[ahead] - u1, np.zeros(ahead.size)])
+    dv = np.maximum.reduce([v0 - v[ahead], v[ahead] - v1, np.zeros(ahead.size)])
+    wide = np.zeros(points.shape[0])
+    wide[ahead] = model.leakage(np.hypot(du, dv) * t[ahead] / sad)
     reach = model.scatter_cutoff_mm
     near = np.flatnonzero((t > 0) & (u > u0 - reach) & (u < u1 + reach)
                           & (v > v0 - reach) & (v < v1 + reach))
     tn, un, vn = t[near], u[near], v[near]
-    depth = radiological_depth(grid, geom, tn, un, vn, model)
-    sad = geom.sad
+    depth = radiological_depth(grid, geom, tn, un, vn, model) if near.size else np.zeros(0)
     iso_scale = sad / tn  # physical mm at distance t -> iso-plane mm
-    base = model.n0 * (sad / tn) ** 2 * model.depth_dose(depth) / (1.0 + model.scatter_total)
+    base = model.n0 * (sad / tn) ** 2 * model.depth_dose(depth)
     # scatter of the whole aperture, shared by its beamlets; the aperture as merged row runs
     scatter = np.zeros(near.size)
     runs = aperture_runs(bl)
@@ -197,18 +255,20 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
         sig_s = sigma * iso_scale
         for a0, a1, b0, b1 in runs:
             scatter += weight * _rect_profile(un, vn, a0, a1, b0, b1, sig_s)
-    scatter *= base
-    # primary, per beamlet, within its cutoff
-    rho = np.clip(local_density[near], 0.05, 2.0)
-    sig_p = model.sigma_water_mm * rho ** (-model.density_exponent) * iso_scale
-    cut = model.primary_cutoff_mm
+    wide[near] += scatter * base * model.scatter_growth(depth)
+    # primary, per beamlet, within a few local sigmas of its edges
+    rho = np.clip(local_density[near], model.min_local_density, 2.0)
+    sig_w = np.sqrt(model.sigma_water_mm**2 + (model.sigma_depth_per_mm * depth) ** 2)
+    sig_p = sig_w * rho ** (-model.density_exponent) * iso_scale
+    cut = model.primary_cutoff_sigmas * sig_p
     indptr = [0]
     rows_all, vals_all = [], []
-    in_field = np.flatnonzero((un > u0 - cut) & (un < u1 + cut) & (vn > v0 - cut) & (vn < v1 + cut))
-    uf, vf = un[in_field], vn[in_field]
+    in_field = np.flatnonzero((un > u0 - cut) & (un < u1 + cut) & (vn > v0 - cut)
+                              & (vn < v1 + cut))
+    uf, vf, cf = un[in_field], vn[in_field], cut[in_field]
     for b in bl:
-        sel = np.flatnonzero((uf > b[0] - cut) & (uf < b[1] + cut) & (vf > b[2] - cut)
-                             & (vf < b[3] + cut))
+        sel = np.flatnonzero((uf > b[0] - cf) & (uf < b[1] + cf) & (vf > b[2] - cf)
+                             & (vf < b[3] + cf))
         idx = in_field[sel]
         val = base[idx] * _rect_profile(un[idx], vn[idx], b[0], b[1], b[2], b[3], sig_p[idx])
         rows_all.append(near[idx])
@@ -217,8 +277,8 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
     primary = sp.csc_matrix(
         (np.concatenate(vals_all), np.concatenate(rows_all).astype(np.int32),
          np.asarray(indptr, dtype=np.int64)), shape=(points.shape[0], bl.shape[0]))
-    keep = scatter > 0
-    return primary, near[keep].astype(np.int32), scatter[keep].astype(np.float32)
+    keep = np.flatnonzero(wide > 0)
+    return primary, keep.astype(np.int32), wide[keep].astype(np.float32)
 
 
 def smoothed_density(grid: DensityGrid, sigma_voxels: float = 1.0) -> np.ndarray:

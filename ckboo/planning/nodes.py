@@ -6,6 +6,14 @@ to the cap with elevation >= ``min_elevation_deg`` (equal-area steps in z, golde
 azimuth), so any count is exact and the set is deterministic. Home (the perch) sits off the
 sphere. The clinical order walks rings of equal elevation, alternating direction ring by ring,
 as the manufacturer's fixed paths do.
+
+The robot's workspace (:class:`Workspace`): the linac must not touch the patient, who goes on
+beyond the scanned thorax (head and abdomen, legs). A node is kept when the beam axis from the
+source to the collimator face, ``face_mm`` from the isocenter (the head's front, an assumption:
+280 mm in front of the source), stays ``clearance_mm`` outside the body's elliptic cylinder
+extended indefinitely along the patient. So low nodes towards the head or the feet go, and
+every kept beam enters through the body's side, never through an end of the scanned length.
+The lattice is grown until exactly the wanted number of nodes survive.
 """
 
 from __future__ import annotations
@@ -15,6 +23,21 @@ from dataclasses import dataclass
 import numpy as np
 
 GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
+
+
+@dataclass(frozen=True)
+class Workspace:
+    body_semi_axes_xz: tuple[float, float]  # the body's cross-section, centred on x = z = 0
+    clearance_mm: float = 50.0
+    face_mm: float = 520.0
+
+    def reachable(self, isocenter: np.ndarray, directions: np.ndarray, sad_mm: float) -> np.ndarray:
+        a, c = (s + self.clearance_mm for s in self.body_semi_axes_xz)
+        ok = np.ones(directions.shape[0], dtype=bool)
+        for s in np.linspace(self.face_mm, sad_mm, 8):
+            p = isocenter + s * directions
+            ok &= (p[:, 0] / a) ** 2 + (p[:, 2] / c) ** 2 > 1.0
+        return ok
 
 
 @dataclass(frozen=True)
@@ -49,11 +72,29 @@ def ring_serpentine(directions: np.ndarray, n_rings: int | None = None) -> list[
     return order
 
 
+def workspace_directions(isocenter: np.ndarray, n: int, min_elevation_deg: float, phase: float,
+                         workspace: Workspace, sad_mm: float) -> np.ndarray:
+    """Exactly ``n`` reachable lattice directions: the smallest lattice with n reachable ones
+    (or, when the count jumps past n, the first lattice above it, its lowest extras dropped)."""
+    for m in range(n, 20 * n):
+        dirs = cap_directions(m, min_elevation_deg, phase)
+        dirs = dirs[workspace.reachable(isocenter, dirs, sad_mm)]
+        if dirs.shape[0] >= n:
+            keep = np.sort(np.argsort(-dirs[:, 2], kind="stable")[:n])
+            return dirs[keep]
+    raise ValueError(f"the workspace leaves fewer than {n} nodes")
+
+
 def cyberknife_nodes(isocenter: np.ndarray, n_beams: int, *, sad_mm: float = 800.0,
                      min_elevation_deg: float = 5.0, phase: float = 0.0,
-                     home_radius_mm: float = 1200.0) -> NodeSet:
+                     home_radius_mm: float = 1200.0, workspace: Workspace | None = None
+                     ) -> NodeSet:
     """``n_beams`` beam nodes around ``isocenter`` plus a perch (node 0) above the feet."""
-    dirs = cap_directions(n_beams, min_elevation_deg, phase)
+    if workspace is None:
+        dirs = cap_directions(n_beams, min_elevation_deg, phase)
+    else:
+        dirs = workspace_directions(isocenter, n_beams, min_elevation_deg, phase, workspace,
+                                    sad_mm)
     # patient axes: x left, y superior, z anterior (up, away from the couch)
     beams = isocenter + sad_mm * dirs
     home_dir = np.array([0.0, -np.cos(np.radians(40.0)), np.sin(np.radians(40.0))])

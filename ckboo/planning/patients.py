@@ -1,10 +1,13 @@
 """The three phantom lung patients: phantom -> node set -> dose matrix (cached) -> instance file.
 
-| name     | tumour                                   | beam nodes | prescription |
-|----------|------------------------------------------|-----------:|-------------:|
-| patient1 | right lung, peripheral                   | 100        | 60 Gy        |
-| patient2 | left lung                                | 91         | 60 Gy        |
-| patient3 | right lung, central (heart/mediastinum)  | 104        | 50 Gy        |
+| name     | tumour                                               | PTV    | beam nodes | Rx    |
+|----------|------------------------------------------------------|-------:|-----------:|------:|
+| patient1 | right lung, peripheral: the PTV abuts the chest wall | 34 cc  | 100        | 60 Gy |
+| patient2 | left lung, large                                     | 82 cc  | 91         | 60 Gy |
+| patient3 | right lung, central: PTV within 1 cm of heart and bronchus | 34 cc | 104   | 50 Gy |
+
+The node sets are limited by the robot's workspace (:class:`ckboo.planning.nodes.Workspace`), so
+no beam enters through the scanned length's ends and some must cross lung or mediastinum.
 
 Regenerate the instance files (bit-identical; the dose matrices go to ``.cache/dose``)::
 
@@ -37,11 +40,12 @@ from ckboo.planning.dose_engine import (
     project,
     smoothed_density,
 )
-from ckboo.planning.nodes import NodeSet, cyberknife_nodes
+from ckboo.planning.nodes import NodeSet, Workspace, cyberknife_nodes
 from ckboo.planning.phantom import Phantom, PhantomSpec, build_phantom
+from ckboo.planning.scoring import FINE_MARGIN_MM, DoseRows, dose_rows
 
 CACHE_DIR = REPO_ROOT / ".cache" / "dose"
-ENGINE_VERSION = "pb-1"
+ENGINE_VERSION = "pb-2"
 OARS = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
 
 # InCise MLC: 115 mm (leaf travel, u) x 100 mm (26 leaf pairs of 3.85 mm, v) at 800 mm.
@@ -60,18 +64,33 @@ class PatientCase:
 
 PATIENTS: dict[str, PatientCase] = {
     "patient1": PatientCase(
-        PhantomSpec(name="patient1", tumor_center=(-88.0, 10.0, 20.0), tumor_radius_mm=15.0,
+        PhantomSpec(name="patient1", tumor_center=(-127.0, 10.0, 20.0), tumor_radius_mm=15.0,
                     prescription_gy=60.0),
         n_beams_nodes=100, node_phase=0.0),
     "patient2": PatientCase(
-        PhantomSpec(name="patient2", tumor_center=(92.0, -8.0, 5.0), tumor_radius_mm=17.0,
+        PhantomSpec(name="patient2", tumor_center=(91.0, -8.0, 5.0), tumor_radius_mm=22.0,
                     prescription_gy=60.0),
         n_beams_nodes=91, node_phase=0.7),
     "patient3": PatientCase(
-        PhantomSpec(name="patient3", tumor_center=(-50.0, -15.0, 12.0), tumor_radius_mm=18.0,
+        PhantomSpec(name="patient3", tumor_center=(-47.0, -20.0, 17.0), tumor_radius_mm=15.0,
                     prescription_gy=50.0),
         n_beams_nodes=104, node_phase=1.9),
 }
+
+
+@dataclass(frozen=True)
+class RowSet:
+    """Dose-matrix rows of a structure and the volume (3 mm voxels) each holds of it."""
+
+    rows: np.ndarray
+    volume: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.rows.size)
+
+    def subset(self, k: np.ndarray) -> RowSet:
+        return RowSet(self.rows[k], self.volume[k])
 
 
 @dataclass
@@ -81,21 +100,39 @@ class PatientData:
     phantom: Phantom
     nodes: NodeSet
     isocenter: np.ndarray
-    voxel_index: np.ndarray  # flat indices (C order) of the dose matrix rows: body voxels
+    scoring: DoseRows  # which voxels the dose-matrix rows are, and the volume of each
     dose: DoseMatrix
     build_seconds: float = 0.0
 
-    def rows_of(self, mask: np.ndarray) -> np.ndarray:
-        """Dose-matrix rows of the voxels of a boolean phantom mask (voxels outside the body,
-        which have no row, are dropped)."""
-        pos = np.full(self.phantom.density.size, -1, dtype=np.int64)
-        pos[self.voxel_index] = np.arange(self.voxel_index.size)
-        rows = pos[np.flatnonzero(mask.ravel())]
-        return rows[rows >= 0]
+    @property
+    def voxel_index(self) -> np.ndarray:
+        """Flat (C order) phantom index of each dose-matrix row's voxel."""
+        return self.scoring.voxel_index
 
-    def structure_rows(self) -> dict[str, np.ndarray]:
-        """Dose-matrix rows of each structure, one structure per voxel (priority order)."""
-        return {name: self.rows_of(m) for name, m in self.phantom.exclusive_masks().items()}
+    def rows_in(self, mask: np.ndarray) -> RowSet:
+        """The dose-matrix rows holding the dose of a boolean phantom mask's scanned voxels,
+        each with the number of the mask's voxels it holds: a coarse row that stands for 8
+        voxels of which 3 are in the mask weighs 3 for it, so every structure's volume and
+        DVH are those of its own voxels."""
+        vr = self.scoring.voxel_row[mask]
+        rows, counts = np.unique(vr[vr >= 0], return_counts=True)
+        return RowSet(rows.astype(np.int64), counts.astype(np.float64))
+
+    def rows_of(self, mask: np.ndarray) -> np.ndarray:
+        return self.rows_in(mask).rows
+
+    def structure_rows(self) -> dict[str, RowSet]:
+        """Rows of each structure, one structure per voxel (priority order)."""
+        return {name: self.rows_in(m) for name, m in self.phantom.exclusive_masks().items()}
+
+    def dose_volume(self, row_dose: np.ndarray) -> np.ndarray:
+        """A per-row dose on the phantom grid (each voxel takes its row's dose; NaN where
+        nothing is scored), for pictures."""
+        out = np.full(self.scoring.voxel_row.shape, np.nan)
+        has = self.scoring.voxel_row >= 0
+        out[has] = np.asarray(row_dose)[self.scoring.voxel_row[has]]
+        return out
+
 
 
 def beamlet_grid() -> np.ndarray:
@@ -138,7 +175,7 @@ def shape_field(ptv_points: np.ndarray, source: np.ndarray, iso: np.ndarray,
 def _cache_key(case: PatientCase, model: BeamModel, nodes: NodeSet) -> str:
     h = hashlib.sha256()
     h.update(repr((ENGINE_VERSION, case, model, MLC_FIELD_MM, BEAMLET_MM,
-                   FIELD_MARGIN_MM)).encode())
+                   FIELD_MARGIN_MM, FINE_MARGIN_MM)).encode())
     h.update(np.ascontiguousarray(nodes.coords).tobytes())
     return h.hexdigest()[:16]
 
@@ -191,6 +228,13 @@ def compute_dose(phantom: Phantom, nodes: NodeSet, iso: np.ndarray, voxel_index:
     return DoseMatrix(primary, scatter, np.concatenate(bl_beam), np.vstack(bl_rects))
 
 
+def patient_nodes(case: PatientCase, iso: np.ndarray, model: BeamModel | None = None) -> NodeSet:
+    """The case's node set, limited by the robot's workspace around its body."""
+    model = model or BeamModel()
+    return cyberknife_nodes(iso, case.n_beams_nodes, sad_mm=model.sad_mm, phase=case.node_phase,
+                            workspace=Workspace(case.spec.body_semi_axes_xz))
+
+
 def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
                  progress: bool = True, use_cache: bool = True,
                  case: PatientCase | None = None) -> PatientData:
@@ -202,8 +246,9 @@ def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path =
     case = case or PATIENTS[name]
     phantom = build_phantom(case.spec)
     iso = phantom.target_centroid
-    nodes = cyberknife_nodes(iso, case.n_beams_nodes, sad_mm=model.sad_mm, phase=case.node_phase)
-    voxel_index = np.flatnonzero(phantom.masks["Body"].ravel())
+    nodes = patient_nodes(case, iso, model)
+    scoring = dose_rows(phantom)
+    voxel_index = scoring.voxel_index
     path = cache_dir / f"{name}-{_cache_key(case, model, nodes)}.npz"
     t0 = time.perf_counter()
     if use_cache and path.exists():
@@ -214,20 +259,21 @@ def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path =
         dm = compute_dose(phantom, nodes, iso, voxel_index, model, progress)
         if use_cache:
             _save_dose(path, dm, voxel_index)
-    return PatientData(name, case, phantom, nodes, iso, voxel_index, dm,
+    return PatientData(name, case, phantom, nodes, iso, scoring, dm,
                        build_seconds=time.perf_counter() - t0)
 
 
 def beam_features(patient: PatientData) -> dict[str, np.ndarray]:
-    """Mean dose per structure of each beam at unit beamlet intensity (the paper's d_i, d_tar)."""
+    """Mean dose per structure of each beam at unit beamlet intensity (the paper's d_i, d_tar),
+    each row weighted by the volume it stands for."""
     dm = patient.dose
     rows = patient.structure_rows()
     names = ["Target", *OARS]
     n_vox = dm.primary.shape[0]
-    # Mt: voxels x structures, each column averages over one structure's voxels
+    # Mt: rows x structures, each column a volume-weighted average over one structure
     Mt = np.zeros((n_vox, len(names)))
     for k, n in enumerate(names):
-        Mt[rows[n], k] = 1.0 / rows[n].size
+        Mt[rows[n].rows, k] = rows[n].volume / rows[n].volume.sum()
     per_beamlet = dm.primary.T @ Mt  # beamlets x structures (sparse x dense: one pass)
     per_beam = np.zeros((dm.n_beams, len(names)))
     np.add.at(per_beam, dm.beamlet_beam, per_beamlet)

@@ -1,7 +1,12 @@
 """Voxel lung phantoms: the open stand-ins for the paper's three CHUM patients.
 
 A phantom is a handful of analytic shapes in patient axes (x: patient's left, y: superior,
-z: anterior; mm, origin at the middle of the body) voxelized on a regular grid. Every size,
+z: anterior; mm, origin at the middle of the thorax) voxelized on a regular grid. The body runs
+the grid's whole length, 762 mm by default, far beyond the thorax (the rib cage spans
+``thorax_half_length_mm`` either side of the origin): a beam from a low node towards the feet
+crosses the abdomen as it would in a patient, instead of entering a 150 mm slab through its cut
+end. The dose is scored over ``scan_half_length_mm`` either side (the lungs plus 30 mm, what a
+planning CT covers; :mod:`ckboo.planning.scoring`). Every size,
 position and density of a patient is a field of :class:`PhantomSpec`, so a new patient is a few
 lines in :mod:`ckboo.planning.patients`.
 
@@ -48,19 +53,41 @@ class CylinderY:
 
 
 @dataclass(frozen=True)
+class Tube:
+    """A straight tube (a capsule) from ``start`` to ``end``: a main bronchus."""
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    radius_mm: float
+
+    def mask(self, X, Y, Z) -> np.ndarray:
+        a, b = np.asarray(self.start), np.asarray(self.end)
+        ab = b - a
+        t = np.clip(((X - a[0]) * ab[0] + (Y - a[1]) * ab[1] + (Z - a[2]) * ab[2]) / (ab @ ab), 0, 1)
+        d2 = (X - a[0] - t * ab[0]) ** 2 + (Y - a[1] - t * ab[1]) ** 2 + (Z - a[2] - t * ab[2]) ** 2
+        return d2 <= self.radius_mm**2
+
+
+@dataclass(frozen=True)
 class PhantomSpec:
     name: str
     tumor_center: tuple[float, float, float]
     tumor_radius_mm: float
     ptv_margin_mm: float = 5.0
     spacing_mm: float = 3.0
-    extent_mm: tuple[float, float, float] = (372.0, 150.0, 246.0)  # x, y, z of the grid
+    extent_mm: tuple[float, float, float] = (372.0, 762.0, 246.0)  # x, y, z of the grid
     body_semi_axes_xz: tuple[float, float] = (175.0, 115.0)
-    right_lung: Ellipsoid = Ellipsoid((-85.0, 0.0, 5.0), (62.0, 140.0, 78.0))
-    left_lung: Ellipsoid = Ellipsoid((85.0, 0.0, 5.0), (58.0, 140.0, 76.0))
+    thorax_half_length_mm: float = 160.0
+    scan_half_length_mm: float = 170.0
+    right_lung: Ellipsoid = Ellipsoid((-88.0, 0.0, 5.0), (66.0, 140.0, 80.0))
+    left_lung: Ellipsoid = Ellipsoid((88.0, 0.0, 5.0), (62.0, 140.0, 78.0))
     heart: Ellipsoid = Ellipsoid((22.0, -40.0, 25.0), (48.0, 45.0, 42.0))
     esophagus: CylinderY = CylinderY((8.0, -45.0), (8.0, 8.0))
     trachea: CylinderY = CylinderY((0.0, -20.0), (9.0, 9.0), (10.0, 1e9))
+    # the proximal bronchial tree, part of "Trachea" (TG-101: trachea and large bronchus):
+    # the main bronchi from the carina (y = 10) down and out into each lung
+    bronchi: tuple[Tube, ...] = (Tube((0.0, 10.0, -20.0), (-42.0, -12.0, -16.0), 7.0),
+                                 Tube((0.0, 10.0, -20.0), (40.0, -18.0, -16.0), 6.0))
     spinal_cord: CylinderY = CylinderY((0.0, -85.0), (6.0, 6.0))
     vertebra: CylinderY = CylinderY((0.0, -80.0), (18.0, 18.0))
     rib_thickness_mm: float = 9.0
@@ -108,8 +135,15 @@ class Phantom:
                 taken |= m
         return out
 
+    def in_scan(self) -> np.ndarray:
+        """Voxels within the planning-CT length (any tissue)."""
+        y = self.origin[1] + self.spacing * np.arange(self.shape[1])
+        inside = np.abs(y) <= self.spec.scan_half_length_mm
+        return np.broadcast_to(inside[None, :, None], self.shape)
+
     def volume_cc(self, name: str) -> float:
-        return float(self.masks[name].sum()) * self.spacing**3 / 1000.0
+        """The structure's volume within the planning-CT length, as it would be contoured."""
+        return float((self.masks[name] & self.in_scan()).sum()) * self.spacing**3 / 1000.0
 
     @property
     def target_centroid(self) -> np.ndarray:
@@ -129,13 +163,16 @@ def build_phantom(spec: PhantomSpec) -> Phantom:
     outer = CylinderY((0.0, 0.0), (a - spec.rib_inset_mm, c - spec.rib_inset_mm)).mask(X, Y, Z)
     inner = CylinderY((0.0, 0.0), (a - spec.rib_inset_mm - spec.rib_thickness_mm,
                                    c - spec.rib_inset_mm - spec.rib_thickness_mm)).mask(X, Y, Z)
-    bands = np.mod(Y - ys[0], spec.rib_pitch_mm) < spec.rib_width_mm
-    ribs = outer & ~inner & bands & (-c + 40.0 < Z)  # no ribs on the flat posterior couch side
+    bands = np.mod(Y, spec.rib_pitch_mm) < spec.rib_width_mm  # fixed to y = 0, not the grid
+    ribs = (outer & ~inner & bands & (-c + 40.0 < Z)  # none on the flat posterior couch side
+            & (np.abs(Y) <= spec.thorax_half_length_mm))
     vertebra = spec.vertebra.mask(X, Y, Z) & body
     cord = spec.spinal_cord.mask(X, Y, Z) & body
     heart = spec.heart.mask(X, Y, Z) & body
     eso = spec.esophagus.mask(X, Y, Z) & body
     trachea = spec.trachea.mask(X, Y, Z) & body
+    for tube in spec.bronchi:
+        trachea |= tube.mask(X, Y, Z) & body
     mediastinum = heart | eso | trachea | vertebra
     rlung = spec.right_lung.mask(X, Y, Z) & inner & ~mediastinum
     llung = spec.left_lung.mask(X, Y, Z) & inner & ~mediastinum

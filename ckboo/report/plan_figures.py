@@ -28,7 +28,7 @@ def plot_dvh(pp: PatientPlans, out_dir: Path) -> Path:
     for ax, s in zip(axes.ravel(), DVH_STRUCTURES, strict=False):
         for method, plan in pp.plans.items():
             label = f"Full plan ({method})" if method == full else method
-            ax.plot(bins, dvh_curve(plan.dose_gy[ph_rows[s]], bins), label=label,
+            ax.plot(bins, dvh_curve(plan.dose_gy[ph_rows[s].rows], bins, ph_rows[s].volume), label=label,
                     color=method_color(method), lw=1.3,
                     ls="--" if method == full else "-")
         ax.set(title=s, xlabel="dose (Gy)", ylabel="volume (%)", ylim=(0, 102))
@@ -51,9 +51,7 @@ def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
     full = pp.full_plan()
     fig, axes = plt.subplots(1, 2, figsize=(13, 5))
     for ax, m in zip(axes, [method, full], strict=True):
-        vol = np.zeros(ph.density.size)
-        vol[patient.voxel_index] = pp.plans[m].dose_gy
-        sl = vol.reshape(ph.shape)[:, k[1], :].T
+        sl = np.nan_to_num(patient.dose_volume(pp.plans[m].dose_gy)[:, k[1], :].T)
         ax.imshow(ph.density[:, k[1], :].T, cmap="gray", origin="lower", extent=ext, vmin=0, vmax=1.7)
         im = ax.imshow(np.ma.masked_less(sl, 0.1 * pp.optimizer.rx), cmap="jet", origin="lower",
                        extent=ext, alpha=0.5, vmin=0, vmax=1.3 * pp.optimizer.rx)
@@ -65,3 +63,43 @@ def plot_dose_wash(pp: PatientPlans, method: str, out_dir: Path) -> Path:
     fig.suptitle(f"{pp.instance}: axial dose through the isocenter (>= 10 % of Rx shown)")
     fig.tight_layout()
     return save_figure(fig, output_file(out_dir, "dose_wash", pp.instance, method, suffix=".png"))
+
+
+ANATOMY_COLORS = {"Target": "red", "Ribs": "wheat", "Heart": "magenta", "Esophagus": "lime",
+                  "Spinal Cord": "yellow", "Trachea": "cyan", "Right Lung": "deepskyblue",
+                  "Left Lung": "dodgerblue"}
+
+
+def plot_anatomy_beams(pp: PatientPlans, method: str, out_dir: Path) -> Path:
+    """The patient's anatomy (axial and coronal slices through the isocenter) with ``method``'s
+    beams: each beam's central axis from its node to the isocenter, projected on the slice."""
+    patient = pp.optimizer.patient
+    ph = patient.phantom
+    iso = patient.isocenter
+    k = np.round((iso - ph.origin) / ph.spacing).astype(int)
+    o, s, shp = ph.origin, ph.spacing, ph.shape
+    ext = [(o[a] - s / 2, o[a] + s * (shp[a] - 0.5)) for a in range(3)]
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.5))
+    views = [("axial (x, z)", (0, 2), (slice(None), k[1], slice(None))),
+             ("coronal (x, y)", (0, 1), (slice(None), slice(None), k[2]))]
+    beams = pp.plans[method].beams
+    for ax, (title, (a, b), sl) in zip(axes, views, strict=True):
+        extent = (*ext[a], *ext[b])
+        ax.imshow(ph.density[sl].T, cmap="gray", origin="lower", extent=extent, vmin=0, vmax=1.7)
+        for name, color in ANATOMY_COLORS.items():
+            m = ph.masks[name][sl]
+            if m.any():
+                ax.contour(m.T.astype(float), levels=[0.5], colors=[color], linewidths=1.0,
+                           extent=extent, origin="lower")
+        for node in beams:
+            src = patient.nodes.coords[node]
+            ax.plot([src[a], iso[a]], [src[b], iso[b]], color="orange", lw=0.7, alpha=0.8)
+        ax.plot(iso[a], iso[b], "r*", ms=8)
+        ax.set(xlim=ext[a], ylim=ext[b], title=f"{title} through the isocenter",
+               xlabel=f"{'xyz'[a]} (mm)", ylabel=f"{'xyz'[b]} (mm)")
+    handles = [plt.Line2D([], [], color=c, label=n) for n, c in ANATOMY_COLORS.items()]
+    handles.append(plt.Line2D([], [], color="orange", label=f"{method} beams ({len(beams)})"))
+    axes[1].legend(handles=handles, fontsize=7, loc="upper right")
+    fig.suptitle(f"{pp.instance}: anatomy and the {method} plan's beams (central axes, projected)")
+    fig.tight_layout()
+    return save_figure(fig, output_file(out_dir, "anatomy", pp.instance, method, suffix=".png"))

@@ -130,9 +130,14 @@ def _value(df: pd.DataFrame, instance: str, method: str, col: str) -> float:
     return float(r[col].iloc[0]) if len(r) else math.nan
 
 
-def time_reduction_pct(df: pd.DataFrame, instance: str, method: str) -> float:
-    clin = _value(df, instance, _reference(), "treatment_time_min")
-    return 100.0 * (1.0 - _value(df, instance, method, "treatment_time_min") / clin)
+def time_reduction_pct(df: pd.DataFrame, instance: str, method: str,
+                       column: str = "treatment_time_min") -> float:
+    """Against the clinical path; ``column``: the headline paper-fit time, or
+    ``treatment_time_mu_min`` (beam-on from the plan's MU)."""
+    if column not in df.columns:
+        return math.nan
+    clin = _value(df, instance, _reference(), column)
+    return 100.0 * (1.0 - _value(df, instance, method, column) / clin)
 
 
 def objective_vs_exact_pct(df: pd.DataFrame, instance: str, method: str) -> float:
@@ -166,7 +171,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str = "r
 
 def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
     header = ["Method", "Obj.", "Proven gap", "Exec. time (s)", "Arm distance (mm)", "Time (min)",
-              "Status", "paper Obj.", "paper exec. (s)", "paper arm (mm)", "paper time (min)"]
+              "Time, plan MU (min)", "Status", "paper Obj.", "paper exec. (s)", "paper arm (mm)",
+              "paper time (min)"]
     rows = []
     for _, r in _rows(df, instance).iterrows():
         pname = paper_name(r["solver"]) if isinstance(r.get("solver"), str) else None
@@ -177,7 +183,8 @@ def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
                      fmt_number(100 * r["gap"], ".1f", "–") + (" %" if pd.notna(r.get("gap")) else ""),
                      fmt_number(r["exec_time_s"], ".3f"),
                      fmt_number(r["arm_distance_mm"], ",.0f"),
-                     fmt_number(r["treatment_time_min"], ".1f"), status,
+                     fmt_number(r["treatment_time_min"], ".1f"),
+                     fmt_number(r.get("treatment_time_mu_min", math.nan), ".1f", "–"), status,
                      fmt_number(p.get("objective"), ".2f", "–"), fmt_number(p.get("exec_time_s"), ".2f", "–"),
                      fmt_number(p.get("arm_distance_mm"), ",.0f", "–"),
                      fmt_number(p.get("treatment_time_min"), ".0f", "–")])
@@ -185,7 +192,8 @@ def table1_md(df: pd.DataFrame, instance: str) -> list[str]:
 
 
 def derived_md(df: pd.DataFrame, instance: str) -> list[str]:
-    header = ["Method", "time vs clinical", "paper", f"objective vs exact ({_exact()})", "paper (vs Gurobi)"]
+    header = ["Method", "time vs clinical", "paper", "time vs clinical, plan MU",
+              f"objective vs exact ({_exact()})", "paper (vs Gurobi)"]
     rows = []
     for _, r in _rows(df, instance).iterrows():
         m = r["method"]
@@ -194,6 +202,7 @@ def derived_md(df: pd.DataFrame, instance: str) -> list[str]:
         pname = paper_name(r["solver"])
         rows.append([m, _pct(-time_reduction_pct(df, instance, m)),
                      _pct(-paper.time_reduction_pct(instance, pname), "–"),
+                     _pct(-time_reduction_pct(df, instance, m, "treatment_time_mu_min"), "–"),
                      _pct(objective_vs_exact_pct(df, instance, m)),
                      _pct(paper.objective_vs_exact_pct(instance, pname), "–")])
     return _table(header, rows)
@@ -297,19 +306,35 @@ def warnings_md(df: pd.DataFrame) -> list[str]:
                    "checkpoint's training domain."]
 
 
-def generalization_md(path: Path) -> list[str]:
-    """The generalization benchmark's table (``scripts/bench_generalization.py``), if it ran."""
+def stale_sets(g: pd.DataFrame, df: pd.DataFrame) -> list[str]:
+    """Instances of this run whose row in the generalization table disagrees with this run's
+    objective for the same method: the table was made on other versions of those instances."""
+    out = []
+    for (inst, method), obj in df.set_index(["instance", "method"])["objective"].items():
+        part = g[(g["set"] == inst) & (g["method"] == method) & (g["n_instances"] == 1)]
+        if len(part) and pd.notna(obj) and abs(float(part["mean_objective"].iloc[0]) - obj) > 1e-6:
+            out.append(str(inst))
+    return sorted(set(out))
+
+
+def generalization_md(path: Path, df: pd.DataFrame | None = None) -> list[str]:
+    """The generalization benchmark's table (``scripts/bench_generalization.py``), if it ran;
+    with ``df`` (this run's Table 1), a warning naming the sets it is stale for."""
     if not path.is_file():
         return [f"Not run (`python scripts/bench_generalization.py` writes `{path.name}`)."]
     g = pd.read_csv(path)
+    stale = stale_sets(g, df) if df is not None else []
     methods = list(dict.fromkeys(g["method"]))
     header = ["Set", "n"] + [f"{m}" for m in methods]
     rows = []
     for name, part in g.groupby("set", sort=False):
         cells = {r.method: f"{r.mean_objective:.3f} ({100 * r.mean_gap:+.1f} %)" for r in part.itertuples()}
         rows.append([str(name), str(int(part["n_instances"].iloc[0]))] + [cells.get(m, "–") for m in methods])
+    warn = ([f"**Stale rows: {', '.join(stale)}.** Their objectives in this table differ from "
+             "Table 1's for the same methods, so they come from earlier versions of those "
+             "instances. Rerun `python scripts/bench_generalization.py`.", ""] if stale else [])
     return (["Mean objective per set (mean gap to the best known in brackets), every method at its "
-             "default work budget.", ""] + _table(header, rows))
+             "default work budget.", ""] + warn + _table(header, rows))
 
 
 def method_mapping(methods: Sequence[str]) -> str:
@@ -346,9 +371,12 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         L += [f"- **{inst}.** {paragraph(df, checks, inst)}"]
     L += ["", "## Warnings", ""] + warnings_md(df)
     L += ["", "## Generalization: held-out instance families", ""]
-    L += generalization_md(Path(info.get("generalization_csv", GENERALIZATION_CSV)))
+    L += generalization_md(Path(info.get("generalization_csv", GENERALIZATION_CSV)), df)
     L += ["", "## Table 1: objective, execution time, arm distance, treatment time", "",
-          "Paper values copied from its Table 1.", ""]
+          "Paper values copied from its Table 1. *Time* is the headline, like-for-like with the "
+          "paper: its Table 1 fit (set-up and beam-on in one fixed part per patient, 20 mm/s, 5.85 s "
+          "per node) unchanged. *Time, plan MU* replaces the fit's assumed 12 min of beam-on by "
+          "this plan's MU at 1000 MU/min (`ckboo/treatment_time.py`).", ""]
     for inst in instances:
         L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
         ex_gap = _value(df, inst, _exact(), "gap")
@@ -381,6 +409,7 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
 
 # ---------------------------------------------------------------- figures and the output folder
 FIGURE_TITLES = {
+    "anatomy": "The phantom patients: anatomy and the headline method's beams",
     "dvh": "Figure 3 analog: cumulative DVH per patient, 25-beam plans vs the full plan",
     "training": "Figure 4 analog: validation objective during training (shipped checkpoint's log)",
     "trajectory": "Figure 5 analog: DQN trajectory vs the clinical path on the node sphere",
@@ -425,6 +454,7 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
     from ckboo.report.figures import plot_trajectories
 
     figs: dict[str, list[Path]] = {k: [] for k in FIGURE_TITLES}
+    figs["anatomy"] = [p for p in plan_figures if p.name.startswith("anatomy_")]
     figs["dvh"] = [p for p in plan_figures if p.name.startswith("dvh_")]
     figs["dose_wash"] = [p for p in plan_figures if p.name.startswith("dose_wash_")]
     PRIMARY, REF = _primary(), _reference()

@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, DoseMatrix, beam_dose
+from ckboo.planning.dose_engine import (
+    PUBLISHED_OUTPUT_FACTORS,
+    PUBLISHED_PDD,
+    PUBLISHED_PERIPHERAL,
+    BeamGeometry,
+    BeamModel,
+    DensityGrid,
+    DoseMatrix,
+    beam_dose,
+)
 
 SPACING = 3.0
 
@@ -25,17 +34,18 @@ def slab_grid(layers, surface_z=0.0, depth_mm=330.0, half_width=120.0) -> Densit
 
 
 def square_field(size_mm: float, step: float = 5.0) -> np.ndarray:
-    edges = np.arange(-size_mm / 2, size_mm / 2 + 1e-9, step)
+    step = size_mm / max(1, round(size_mm / step))
+    edges = -size_mm / 2 + step * np.arange(round(size_mm / step) + 1)
     return np.array([[a, a + step, b, b + step] for a in edges[:-1] for b in edges[:-1]])
 
 
-def axis_dose(grid, source_z, depths, field_mm, surface_z=0.0, model=None, rho=None):
+def axis_dose(grid, source_z, depths, field_mm, surface_z=0.0, model=None, rho=None, step=5.0):
     model = model or BeamModel()
     src = np.array([0.0, 0.0, source_z])
     iso = np.array([0.0, 0.0, 0.0])
     pts = np.stack([np.zeros_like(depths), np.zeros_like(depths), surface_z - depths], axis=1)
     local = grid.sample(pts) if rho is None else np.full(len(depths), rho)
-    geom = BeamGeometry(src, iso, square_field(field_mm))
+    geom = BeamGeometry(src, iso, square_field(field_mm, step))
     prim, rows, vals = beam_dose(grid, pts, local, geom, model)
     dm = DoseMatrix(prim, _scatter_col(rows, vals, len(depths)), np.zeros(prim.shape[1], int),
                     geom.beamlets)
@@ -48,20 +58,50 @@ def _scatter_col(rows, vals, n):
     return sp.csc_matrix((vals, (rows, np.zeros(rows.size, dtype=int))), shape=(n, 1))
 
 
-def test_pdd_10cm_for_10x10_at_100cm_ssd_in_published_range():
-    grid = slab_grid([])
-    depths = np.arange(1.5, 301.0, 1.5)
-    d = axis_dose(grid, 1000.0, depths, 100.0)  # iso on the surface: SSD = SAD = 1000 mm
-    dmax_depth = depths[np.argmax(d)]
-    pdd10 = d[np.argmin(abs(depths - 100.0))] / d.max()
-    assert 10.0 <= dmax_depth <= 20.0  # published 6 MV d_max: 15 mm
-    assert 0.62 <= pdd10 <= 0.68  # BJR Suppl. 25: 66.7 %
+def test_depth_of_maximum_is_the_published_15_mm():
+    depths = np.arange(1.5, 60.0, 1.5)
+    d = axis_dose(slab_grid([]), 1000.0, depths, 100.0)  # iso on the surface: SSD = SAD
+    assert 10.0 <= depths[np.argmax(d)] <= 20.0
+
+
+@pytest.mark.parametrize(("side", "depth", "published"), PUBLISHED_PDD)
+def test_depth_dose_within_two_points_of_published_6mv(side, depth, published):
+    """Field-size dependence: the 2 x 2 cm field's PDD(10) lies ~9 points below 10 x 10's."""
+    depths = np.r_[np.arange(9.0, 24.0, 1.5), depth]
+    d = axis_dose(slab_grid([]), 1000.0, depths, side, step=2.5)
+    assert 100.0 * d[-1] / d[:-1].max() == pytest.approx(published, abs=2.0)
+
+
+@pytest.mark.parametrize(("cone", "published"), [r for r in PUBLISHED_OUTPUT_FACTORS if r[0] >= 10])
+def test_small_field_output_factor_within_3_percent(cone, published):
+    """A square of the cone's area, 15 mm deep at 800 mm SAD, against the 60 mm cone's."""
+    grid = slab_grid([], surface_z=15.0)
+    side = cone * np.sqrt(np.pi) / 2
+    ref = axis_dose(grid, 800.0, np.array([15.0]), 60.0 * np.sqrt(np.pi) / 2, surface_z=15.0,
+                    step=2.5)
+    d = axis_dose(grid, 800.0, np.array([15.0]), side, surface_z=15.0, step=2.5)
+    assert d[0] / ref[0] == pytest.approx(published, rel=0.03)
+
+
+@pytest.mark.parametrize(("distance", "published"), PUBLISHED_PERIPHERAL)
+def test_peripheral_dose_follows_petti_2006(distance, published):
+    """Dose per MU 10 cm deep at a distance from a 60 mm field's edge (Petti: 0.16 % at 18 cm)."""
+    grid = slab_grid([], depth_mm=150.0, half_width=60.0)
+    x = 30.0 * 900.0 / 800.0 + distance  # the field edge at 10 cm depth, then outward
+    pts = np.array([[x, 0.0, -100.0]])
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(60.0))
+    prim, rows, vals = beam_dose(grid, pts, np.ones(1), geom)
+    dose = float(prim.sum()) + float(vals.sum())
+    assert dose / 100.0 == pytest.approx(published / 100.0, rel=0.1)  # cGy per MU -> fraction
+    if distance == 180.0:
+        assert 0.001 <= dose <= 0.002  # the issue's bound: 0.1-0.2 % of MU
 
 
 def test_exponential_falloff_past_buildup():
     grid = slab_grid([])
     depths = np.arange(40.0, 250.0, 6.0)
-    d = axis_dose(grid, 1000.0, depths, 100.0, model=BeamModel(scatter=()))
+    d = axis_dose(grid, 1000.0, depths, 100.0,
+                  model=BeamModel(scatter=(), leakage_fraction=0.0))
     t = 1000.0 + depths
     slope, _ = np.polyfit(depths, np.log(d * t**2), 1)  # inverse-square removed
     assert slope == pytest.approx(-BeamModel().mu_per_mm, rel=0.05)
@@ -73,7 +113,7 @@ def test_inverse_square_along_the_axis_through_air():
     for surface in (100.0, 0.0, -100.0):
         grid = slab_grid([], surface_z=surface)
         d = axis_dose(grid, 800.0, np.array([15.0]), 100.0, surface_z=surface,
-                      model=BeamModel(scatter=()))
+                      model=BeamModel(scatter=(), leakage_fraction=0.0))
         t = 800.0 - surface + 15.0
         out.append(d[0] * t**2)
     assert np.ptp(out) / np.mean(out) < 0.01

@@ -26,10 +26,26 @@ def test_v20_counts_and_dmax_dmean():
 
 def test_conformity_and_curve():
     body = np.array([60.0, 61.0, 40.0, 31.0, 10.0, 29.0])
-    c = conformity(body, target_voxels=2, prescription=60.0)
+    c = conformity(body, target_volume=2, prescription=60.0)
     assert c["R100"] == 1.0 and c["R50"] == 2.0
     curve = dvh_curve(np.array([1.0, 2.0, 3.0, 4.0]), np.array([0.0, 2.0, 4.5]))
     assert curve.tolist() == [100.0, 75.0, 0.0]
+
+
+def test_a_row_of_volume_k_counts_as_k_voxels():
+    rng = np.random.default_rng(3)
+    dose = rng.uniform(0, 70, 200)
+    vol = rng.integers(1, 9, 200).astype(float)
+    copies = np.repeat(dose, vol.astype(int))
+    for p in (2, 50, 95, 98):
+        assert dose_at_volume(dose, p, vol) == dose_at_volume(copies, p)
+    assert oar_metrics(dose, vol) == pytest.approx(oar_metrics(copies))
+    assert target_metrics(dose, vol) == pytest.approx(target_metrics(copies))
+    bins = np.linspace(0, 70, 15)
+    assert np.allclose(dvh_curve(dose, bins, vol), dvh_curve(copies, bins))
+    assert conformity(dose, 10.0, 60.0, vol) == pytest.approx(conformity(copies, 10.0, 60.0))
+    with pytest.raises(ValueError, match="volumes"):
+        oar_metrics(dose, vol[:-1])
 
 
 def _metrics(over=None):

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -12,8 +14,6 @@ from ckboo.planning.fmo import (
     mu_per_beam,
     solve_penalized,
 )
-from ckboo.planning.patients import PatientCase, load_patient
-from ckboo.planning.phantom import PhantomSpec
 
 
 def _tiny_system():
@@ -30,7 +30,9 @@ def test_fmo_reaches_the_known_optimum_on_a_tiny_matrix(backend):
     P, S, B = _tiny_system()
     rx = 60.0
     idx = np.arange(12)
-    terms = [(Penalty("Target", "under", rx, 1.0), idx), (Penalty("Target", "over", rx, 1.0), idx)]
+    w = np.full(12, 1 / 12)
+    terms = [(Penalty("Target", "under", rx, 1.0), idx, w),
+             (Penalty("Target", "over", rx, 1.0), idx, w)]
     proto = Protocol(penalties=(), mu_weight=0.0, smooth_weight=0.0, backend=backend)
     x, status, obj = solve_penalized(P, S, B, terms, rx, proto, sp.csr_matrix((0, 4)))
     ref, _ = nnls(P.toarray(), np.full(12, rx))
@@ -46,20 +48,11 @@ def test_sliding_window_mu():
     assert mu_per_beam(w, rects, np.zeros(4, int), 1).tolist() == [4.0]
 
 
-@pytest.fixture(scope="module")
-def mini_patient(tmp_path_factory):
-    """A coarse (6 mm) copy of patient 1 with eight beam nodes: seconds, not minutes."""
-    spec = PhantomSpec(name="mini", tumor_center=(-88.0, 10.0, 20.0), tumor_radius_mm=15.0,
-                       spacing_mm=6.0, prescription_gy=60.0)
-    case = PatientCase(spec, n_beams_nodes=8, node_phase=0.3, n_beams=3)
-    return load_patient("mini", case=case, cache_dir=tmp_path_factory.mktemp("dose"),
-                        progress=False)
-
-
 def test_normalization_gives_d95_equal_prescription(mini_patient):
     opt = FluenceOptimizer(mini_patient)
     plan = opt.solve([1, 3, 5])
-    d95 = dose_at_volume(plan.dose_gy[opt.rows_full["Target"]], 95)
+    tr = opt.rows_full["Target"]
+    d95 = dose_at_volume(plan.dose_gy[tr.rows], 95, tr.volume)
     assert d95 == pytest.approx(60.0, rel=1e-12)
     assert plan.normalization > 0 and plan.total_mu > 0
     assert plan.beam_on_min == pytest.approx(plan.total_mu / 1000)
@@ -101,3 +94,25 @@ def test_same_beams_same_dose_and_dvh_columns(mini_patient):
     a, b = a_opt.solve([1, 3, 5]), b_opt.solve([5, 1, 3])
     assert np.array_equal(a.dose_gy, b.dose_gy) and a.total_mu == b.total_mu
     assert a_opt.metrics(a.dose_gy) == b_opt.metrics(b.dose_gy)
+
+
+def test_clarabel_certifies_the_lbfgs_optimum(mini_patient):
+    """The same FMO problem (volume-weighted penalties, MU limits, smoothing) solved by the
+    conic interior-point path: L-BFGS-B's objective lies within 0.1 % of Clarabel's."""
+    base = default_protocol(60.0)
+    objs = {}
+    for backend in ("lbfgs", "clarabel"):
+        opt = FluenceOptimizer(mini_patient, replace(base, backend=backend, max_rounds=1))
+        plan = opt.solve([1, 3, 5, 7])
+        assert plan.status == "optimal", (backend, plan.status)
+        objs[backend] = plan.objective
+    assert objs["lbfgs"] == pytest.approx(objs["clarabel"], rel=1e-3)
+    assert objs["lbfgs"] >= objs["clarabel"] * (1 - 1e-4)  # a local method cannot beat the optimum
+
+
+def test_per_node_mu_limit_binds(mini_patient):
+    tight = replace(default_protocol(60.0), max_mu_per_node=1.0, max_rounds=1)
+    opt = FluenceOptimizer(mini_patient, tight)
+    plan = opt.solve([1, 3, 5])
+    x = plan.weights / plan.normalization  # the solve's beamlet MU, before D95 scaling
+    assert x.max() <= 1.0 * 5 * (1 + 1e-9)  # per fraction x 5 fractions

@@ -1,12 +1,22 @@
 """Phantom patients: geometry, node sets, field shaping, and the committed instance files."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+from scipy.ndimage import distance_transform_edt
 
 from ckboo.instance import load_instance
 from ckboo.paths import PATIENTS_DIR
-from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
-from ckboo.planning.nodes import cyberknife_nodes
+from ckboo.planning.dose_engine import (
+    BeamGeometry,
+    BeamModel,
+    DensityGrid,
+    beam_dose,
+    project,
+    radiological_depth,
+    smoothed_density,
+)
 from ckboo.planning.patients import (
     BEAMLET_MM,
     MLC_FIELD_MM,
@@ -14,16 +24,18 @@ from ckboo.planning.patients import (
     PATIENTS,
     load_patient,
     patient_instance,
+    patient_nodes,
     shape_field,
 )
 from ckboo.planning.phantom import build_phantom
+from ckboo.planning.scoring import dose_rows
 
 EXPECTED_NODES = {"patient1": 100, "patient2": 91, "patient3": 104}
 EXPECTED_RX = {"patient1": 60.0, "patient2": 60.0, "patient3": 50.0}
-VOLUME_CC = {  # plausible ranges for a 15 cm cranio-caudal slab of an adult thorax
-    "Target": (15, 80), "GTV": (8, 40), "Right Lung": (1200, 3000), "Left Lung": (1200, 3000),
-    "Heart": (200, 700), "Esophagus": (15, 60), "Spinal Cord": (8, 40), "Trachea": (5, 40),
-    "Ribs": (100, 500), "Body": (7000, 14000),
+VOLUME_CC = {  # plausible ranges for the 34 cm planning-CT length of an adult thorax
+    "Target": (25, 100), "GTV": (10, 50), "Right Lung": (1500, 3200), "Left Lung": (1400, 3200),
+    "Heart": (200, 700), "Esophagus": (30, 100), "Spinal Cord": (20, 60), "Trachea": (15, 60),
+    "Ribs": (300, 1500), "Body": (15000, 25000),
 }
 
 
@@ -47,6 +59,57 @@ def test_grid_and_structure_volumes(phantoms):
         assert total.max() == 1  # one structure per voxel after the priority rule
 
 
+def test_the_body_is_full_length_and_the_scan_is_the_thorax(phantoms):
+    for ph in phantoms.values():
+        assert ph.density.shape[1] * ph.spacing >= 500.0  # cranio-caudal
+        assert ph.masks["Body"][:, [0, -1], :].any(axis=(0, 2)).all()  # body at both grid ends
+        rows = dose_rows(ph)
+        scanned = (ph.masks["Body"] & ph.in_scan()).sum()
+        assert rows.volume.sum() == scanned  # the coarse rows stand for every scanned voxel
+        assert rows.voxel_index.size < 0.25 * scanned
+        assert np.all(rows.volume[ph.masks["Target"].ravel()[rows.voxel_index]] == 1)  # fine
+
+
+def test_hard_anatomies(phantoms):
+    """patient1's PTV abuts the ribs; patient3's lies within 1 cm of the heart; patient2's is
+    large (60-100 cc)."""
+    def gap(ph, organ):
+        dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
+        return float(dist[ph.masks[organ]].min())
+
+    assert gap(phantoms["patient1"], "Ribs") <= ph_voxel(phantoms)
+    assert gap(phantoms["patient3"], "Heart") <= 10.0
+    assert 60.0 <= phantoms["patient2"].volume_cc("Target") <= 100.0
+
+
+def ph_voxel(phantoms) -> float:
+    return max(ph.spacing for ph in phantoms.values())
+
+
+@pytest.mark.parametrize("name", list(PATIENTS))
+def test_depths_do_not_change_when_the_phantom_grows(name, phantoms):
+    """Every node's water-equivalent depth to the isocenter moves < 1 % when the phantom is
+    made 204 mm longer: no beam enters through an end of the modelled anatomy."""
+    case = PATIENTS[name]
+    ph = phantoms[name]
+    x, y, z = case.spec.extent_mm
+    longer = build_phantom(replace(case.spec, extent_mm=(x, y + 204.0, z)))
+    iso = ph.target_centroid
+    nodes = patient_nodes(case, iso)
+    model = BeamModel()
+    out = []
+    for p in (ph, longer):
+        grid = DensityGrid(p.density, p.origin, p.spacing)
+        depths = []
+        for src in nodes.coords[1:]:
+            geom = BeamGeometry(src, iso, np.zeros((1, 4)))
+            t, u, v = project(iso[None, :], geom)
+            depths.append(radiological_depth(grid, geom, t, u, v, model)[0])
+        out.append(np.array(depths))
+    assert np.all(out[0] > 30.0)
+    assert np.max(np.abs(out[1] / out[0] - 1.0)) < 0.01
+
+
 def test_tumour_sides(phantoms):
     right = phantoms["patient1"].masks["Right Lung"]
     centroid = {n: ph.target_centroid for n, ph in phantoms.items()}
@@ -58,7 +121,7 @@ def test_tumour_sides(phantoms):
 @pytest.mark.parametrize("name", list(PATIENTS))
 def test_node_sets(name, phantoms):
     iso = phantoms[name].target_centroid
-    nodes = cyberknife_nodes(iso, PATIENTS[name].n_beams_nodes, phase=PATIENTS[name].node_phase)
+    nodes = patient_nodes(PATIENTS[name], iso)
     beams = [i for i in range(nodes.coords.shape[0]) if i != nodes.home]
     assert len(beams) == EXPECTED_NODES[name]
     r = np.linalg.norm(nodes.coords[beams] - iso, axis=1)
@@ -86,7 +149,7 @@ def test_single_beam_dose_in_a_patient(phantoms):
     ph = phantoms["patient3"]
     iso = ph.target_centroid
     grid = DensityGrid(ph.density, ph.origin, ph.spacing)
-    body = np.flatnonzero(ph.masks["Body"].ravel())
+    body = np.flatnonzero((ph.masks["Body"] & ph.in_scan()).ravel())
     pts = ph.voxel_centers()[body]
     local = smoothed_density(grid).ravel()[body]
     src = iso + 800.0 * np.array([0.6, 0.0, 0.8])
@@ -95,8 +158,8 @@ def test_single_beam_dose_in_a_patient(phantoms):
     d = np.asarray(prim.sum(axis=1)).ravel()
     d[rows] += vals
     pos = {v: k for k, v in enumerate(body)}
-    target = [pos[i] for i in np.flatnonzero(ph.masks["Target"].ravel())]
-    cord = [pos[i] for i in np.flatnonzero(ph.masks["Spinal Cord"].ravel())]
+    target = [pos[i] for i in np.flatnonzero((ph.masks["Target"] & ph.in_scan()).ravel())]
+    cord = [pos[i] for i in np.flatnonzero((ph.masks["Spinal Cord"] & ph.in_scan()).ravel())]
     assert d[target].mean() > 0.5  # cGy per MU per beamlet, ~SAD and a few cm deep
     assert d[cord].mean() < 0.1 * d[target].mean()
     assert d.min() >= 0
@@ -114,7 +177,7 @@ def test_committed_instance_files(name, phantoms):
     # the geometry regenerates bit-identically from the phantom and node code
     ph = phantoms[name]
     iso = ph.target_centroid
-    nodes = cyberknife_nodes(iso, PATIENTS[name].n_beams_nodes, phase=PATIENTS[name].node_phase)
+    nodes = patient_nodes(PATIENTS[name], iso)
     assert np.array_equal(inst.isocenter, iso)
     assert np.array_equal(inst.coords, nodes.coords)
     assert list(inst.clinical_order) == nodes.clinical_order

@@ -153,3 +153,10 @@ def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
     md = report.generalization_md(csv)
     assert "| M-300 | 50 | 10.500 (+4.0 %) |" in md
     assert report.generalization_md(tmp_path / "none.csv")[0].startswith("Not run")
+    # a single-instance set whose objective differs from this run's Table 1 is flagged stale
+    pd.DataFrame([{"set": "patient1", "method": "ils", "n_instances": 1, "mean_objective": 11.5,
+                   "mean_gap": 0.0}]).to_csv(csv, index=False)
+    t1 = pd.DataFrame([{"instance": "patient1", "method": "ils", "objective": 10.7}])
+    assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
+    t1["objective"] = 11.5
+    assert not any("Stale" in line for line in report.generalization_md(csv, t1))

@@ -1,0 +1,68 @@
+"""FMO speed and agreement: L-BFGS-B (the default) against cvxpy + Clarabel (the certifying path)
+on the same problem, one planning round, for each patient's 25-beam plans in results/table1.csv.
+
+Target (issue 15): Clarabel solves the same problem within 2x L-BFGS-B's time, exploiting the
+engine's structure (dose = P x + S t, t = B x: the per-beam scatter stays a factor, so the KKT
+system stays sparse), and L-BFGS-B's objective lies within 0.1 % of Clarabel's optimum.
+
+    python scripts/bench_fmo.py                 # results/bench/fmo.csv
+    python scripts/bench_fmo.py --methods ils,heuristic --patients patient1
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+
+import pandas as pd
+from tqdm import tqdm
+
+from ckboo.atomic import write_text_atomic
+from ckboo.paths import RESULTS_DIR
+from ckboo.planning.fmo import FluenceOptimizer, default_protocol
+from ckboo.planning.patients import PATIENTS, load_patient
+
+OUT = RESULTS_DIR / "bench" / "fmo.csv"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--patients", default=",".join(PATIENTS))
+    ap.add_argument("--methods", default="ils,heuristic,dqn")
+    ap.add_argument("--results", default=str(RESULTS_DIR / "table1.csv"))
+    a = ap.parse_args(argv)
+    t1 = pd.read_csv(a.results, keep_default_na=False)
+    rows = []
+    jobs = [(p, m) for p in a.patients.split(",") for m in a.methods.split(",")]
+    patients = {}
+    for name, method in tqdm(jobs, desc="FMO backends", unit="plan"):
+        sel = t1[(t1["instance"] == name) & (t1["method"] == method)]
+        if not len(sel) or not sel["sequence"].iloc[0]:
+            continue
+        beams = [int(v) for v in str(sel["sequence"].iloc[0]).split()]
+        patient = patients.setdefault(name, load_patient(name, progress=False))
+        rx = float(patient.case.spec.prescription_gy)
+        out = {}
+        for backend in ("lbfgs", "clarabel"):
+            proto = replace(default_protocol(rx), backend=backend, max_rounds=1)
+            opt = FluenceOptimizer(patient, proto)
+            t0 = time.perf_counter()
+            plan = opt.solve(beams)
+            out[backend] = (time.perf_counter() - t0, plan.objective, plan.status)
+        (tl, ol, sl), (tc, oc, sc) = out["lbfgs"], out["clarabel"]
+        rows.append({"patient": name, "method": method, "beams": len(beams),
+                     "lbfgs_s": tl, "clarabel_s": tc, "time_ratio": tc / tl,
+                     "lbfgs_objective": ol, "clarabel_objective": oc,
+                     "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
+                     "lbfgs_status": sl, "clarabel_status": sc})
+    df = pd.DataFrame(rows)
+    write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
+    print(df.to_string(index=False))
+    print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x; "
+          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
