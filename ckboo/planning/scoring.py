@@ -10,7 +10,7 @@ of the thorax's middle), at two resolutions:
 A row's ``volume`` is the number of 3 mm voxels it stands for (1 or up to 8); every dose-volume
 metric, FMO term and beam feature weights rows by it, so the volumes stay right. A coarse row
 belongs to the structures of the voxel that represents it. This keeps the dose matrix to about a
-fifth of the rows of a full 3 mm grid of the scanned body; ``scripts/bench_scoring.py`` measures
+sixth of the rows of a full 3 mm grid of the scanned body; ``scripts/bench_scoring.py`` measures
 what it changes in the plan metrics against the full grid.
 """
 
