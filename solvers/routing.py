@@ -29,6 +29,12 @@ from ckboo.stop import Stop
 
 SCALE = 1e6
 DEFAULT_STOP = Stop(max_iterations=100)
+# Guided local search cannot always produce k solutions: on a tiny instance with most arcs
+# forbidden (5 nodes, N = 1-2, 5-7 forbidden edges in the fuzz set) it finds every route early
+# and then searches forever without a new one. A stop without a wall limit therefore gets this
+# safety cap; when it binds the row says ``stopped_by: time`` (not reproducible), as a harness
+# job that hits its wall cap does.
+SAFETY_CAP_S = 30.0
 
 
 @register
@@ -91,13 +97,13 @@ class OrToolsRouting(Solver):
             routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH)
         if stop.max_iterations is not None:
             params.solution_limit = int(stop.max_iterations)
-        left = stop.time_limit_s
-        if left is not None:
-            left -= time.perf_counter() - t0  # building the model counts
-            params.time_limit.CopyFrom(Duration(seconds=int(max(0.0, left)),
-                                                nanos=int(1e9 * (max(0.0, left) % 1))))
+        wall = stop.time_limit_s if stop.time_limit_s is not None else SAFETY_CAP_S
+        left = max(0.0, wall - (time.perf_counter() - t0))  # building the model counts
+        params.time_limit.CopyFrom(Duration(seconds=int(left), nanos=int(1e9 * (left % 1))))
         assignment = model.SolveWithParameters(params)
         extras = {"status": int(model.status()), "objective_units": None, "sees_spread": False}
+        if time.perf_counter() - t0 >= 0.99 * wall:
+            extras["stopped_by"] = "time"
         if assignment is None:
             return make_solution(inst, self.name, None, status="unknown",
                                  wall_time_s=time.perf_counter() - t0, seed=seed,

@@ -40,13 +40,15 @@ def _check(raw: bytes, path, chosen) -> None:
             assert sol.status in ("infeasible", "unknown") and sol.extras.get("reason"), name
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=400, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(rng=st.randoms(use_true_random=False))
 def test_mutated_files_load_or_raise_instance_error(rng, tmp_path):
     _check(mutated_file(VAL, rng), tmp_path / "m.json", LOADER_ONLY)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(rng=st.randoms(use_true_random=False))
 def test_every_solver_handles_what_the_loader_accepts(rng, tmp_path):
     _check(mutated_file(VAL, rng), tmp_path / "m.json", ALL)

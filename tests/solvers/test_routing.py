@@ -56,3 +56,27 @@ def test_wall_limit_counts_model_building(inst):
 def test_a_stop_it_cannot_honour_is_refused_by_name(inst, stop):
     with pytest.raises(ValueError, match="routing: "):
         make_solver("routing").solve(inst, stop)
+
+
+def test_a_search_that_cannot_reach_its_solution_limit_still_ends(tmp_path, monkeypatch):
+    """A 5-node fuzz instance with most arcs forbidden: guided local search finds every route
+    and then never a new one, so 100 solutions are never reached. Without a wall limit in the
+    stop, the safety cap ends it, and the row says it stopped on time."""
+    import json
+    import random
+
+    import solvers.routing as routing
+    from ckboo.fuzz import TINY, mutated_file
+    from ckboo.instance import load_instance
+    from ckboo.objective import evaluate
+    from ckboo.registry import make_solver
+
+    path = tmp_path / "m.json"
+    path.write_bytes(mutated_file(json.loads(json.dumps(TINY)), random.Random(33)))
+    inst = load_instance(path)
+    monkeypatch.setattr(routing, "SAFETY_CAP_S", 1.0)
+    solver = make_solver("routing")
+    sol = solver.solve(inst, solver.default_stop, seed=0)
+    assert sol.wall_time_s < 5.0
+    assert sol.extras.get("stopped_by") == "time"
+    assert sol.objective == evaluate(inst, sol.sequence).total
