@@ -102,7 +102,7 @@ def write_reference(path: Path) -> None:
 
 # ---------------------------------------------------------------- ckboo (the project's venv)
 def ckboo_case(field_mm: float, lung: bool) -> tuple[np.ndarray, np.ndarray]:
-    from ckboo.planning.dose_engine import BeamGeometry, DensityGrid, beam_dose
+    from ckboo.planning.dose_engine import BeamGeometry, DensityGrid, beam_dose, square_beamlets
 
     spacing = 1.0
     n_lat, n_depth = 160, 300
@@ -115,11 +115,7 @@ def ckboo_case(field_mm: float, lung: bool) -> tuple[np.ndarray, np.ndarray]:
     grid = DensityGrid(np.broadcast_to(rho, (n_lat, n_lat, n_depth)).copy(), origin, spacing)
     iso = np.array([0.0, 0.0, -ISO_DEPTH])
     src = iso + np.array([0.0, 0.0, SAD])
-    step = field_mm / max(1, round(field_mm / 2.5))
-    e = -field_mm / 2 + step * np.arange(round(field_mm / step) + 1)
-    rects = np.array([[e[i], e[i + 1], e[j], e[j + 1]] for i in range(len(e) - 1)
-                      for j in range(len(e) - 1)])
-    geom = BeamGeometry(src, iso, rects)
+    geom = BeamGeometry(src, iso, square_beamlets(field_mm, 2.5))
 
     def dose(pts: np.ndarray) -> np.ndarray:
         local = grid.sample(pts)

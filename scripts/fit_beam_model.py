@@ -26,6 +26,7 @@ from ckboo.planning.dose_engine import (
     BeamModel,
     DensityGrid,
     beam_dose,
+    square_beamlets,
 )
 
 SPACING = 2.0
@@ -43,13 +44,6 @@ def water(depth_mm: float = 330.0, half_width: float = 150.0) -> DensityGrid:
     return DensityGrid(density, origin, SPACING)
 
 
-def square_field(side_mm: float, step: float = 2.5) -> np.ndarray:
-    n = max(1, int(round(side_mm / step)))
-    step = side_mm / n
-    e = -side_mm / 2 + step * np.arange(n + 1)
-    return np.array([[e[i], e[i + 1], e[j], e[j + 1]] for i in range(n) for j in range(n)])
-
-
 def axis_dose(grid: DensityGrid, model: BeamModel, sad: float, iso_depth: float,
               side_mm: float, depths: np.ndarray) -> np.ndarray:
     """Central-axis dose per MU (all beamlets at 1 MU) at ``depths`` below the surface z = 0,
@@ -58,7 +52,7 @@ def axis_dose(grid: DensityGrid, model: BeamModel, sad: float, iso_depth: float,
     src = iso + np.array([0.0, 0.0, sad])
     pts = np.stack([np.zeros_like(depths), np.zeros_like(depths), -depths], axis=1)
     prim, rows, vals = beam_dose(grid, pts, np.ones(len(depths)),
-                                 BeamGeometry(src, iso, square_field(side_mm)), model)
+                                 BeamGeometry(src, iso, square_beamlets(side_mm, 2.5)), model)
     wide = np.zeros(len(depths))
     wide[rows] = vals
     return np.asarray(prim.sum(axis=1)).ravel() + wide
@@ -84,7 +78,7 @@ def penumbra(grid: DensityGrid, model: BeamModel, side_mm: float, depth_mm: floa
     x = np.arange(0.0, side_mm, 0.25)
     pts = np.stack([x, np.zeros_like(x), np.full_like(x, -depth_mm)], axis=1)
     prim, rows, vals = beam_dose(grid, pts, np.ones(x.size),
-                                 BeamGeometry(src, iso, square_field(side_mm)), model)
+                                 BeamGeometry(src, iso, square_beamlets(side_mm, 2.5)), model)
     d = np.asarray(prim.sum(axis=1)).ravel()
     d[rows] += vals
     d /= d[0]

@@ -204,6 +204,14 @@ def _rect_profile(u, v, u0, u1, v0, v1, sigma):
     return 0.25 * (erf((u1 - u) / s) - erf((u0 - u) / s)) * (erf((v1 - v) / s) - erf((v0 - v) / s))
 
 
+def square_beamlets(side_mm: float, step_mm: float) -> np.ndarray:
+    """An open square field on the iso plane as beamlets of about ``step_mm`` (the side split
+    into whole steps): the field of the water-phantom fits, cross-checks and tests."""
+    n = max(1, int(round(side_mm / step_mm)))
+    e = -side_mm / 2 + (side_mm / n) * np.arange(n + 1)
+    return np.array([[e[i], e[i + 1], e[j], e[j + 1]] for i in range(n) for j in range(n)])
+
+
 def aperture_runs(beamlets: np.ndarray) -> list[tuple[float, float, float, float]]:
     """The union of beamlet rectangles as maximal runs along u, one list per beamlet row."""
     runs = []

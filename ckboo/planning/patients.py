@@ -118,9 +118,6 @@ class PatientData:
         rows, counts = np.unique(vr[vr >= 0], return_counts=True)
         return RowSet(rows.astype(np.int64), counts.astype(np.float64))
 
-    def rows_of(self, mask: np.ndarray) -> np.ndarray:
-        return self.rows_in(mask).rows
-
     def structure_rows(self) -> dict[str, RowSet]:
         """Rows of each structure, one structure per voxel (priority order)."""
         return {name: self.rows_in(m) for name, m in self.phantom.exclusive_masks().items()}

@@ -12,6 +12,7 @@ from ckboo.planning.dose_engine import (
     DensityGrid,
     DoseMatrix,
     beam_dose,
+    square_beamlets,
 )
 
 SPACING = 3.0
@@ -33,19 +34,13 @@ def slab_grid(layers, surface_z=0.0, depth_mm=330.0, half_width=120.0) -> Densit
     return DensityGrid(density, origin, SPACING)
 
 
-def square_field(size_mm: float, step: float = 5.0) -> np.ndarray:
-    step = size_mm / max(1, round(size_mm / step))
-    edges = -size_mm / 2 + step * np.arange(round(size_mm / step) + 1)
-    return np.array([[a, a + step, b, b + step] for a in edges[:-1] for b in edges[:-1]])
-
-
 def axis_dose(grid, source_z, depths, field_mm, surface_z=0.0, model=None, rho=None, step=5.0):
     model = model or BeamModel()
     src = np.array([0.0, 0.0, source_z])
     iso = np.array([0.0, 0.0, 0.0])
     pts = np.stack([np.zeros_like(depths), np.zeros_like(depths), surface_z - depths], axis=1)
     local = grid.sample(pts) if rho is None else np.full(len(depths), rho)
-    geom = BeamGeometry(src, iso, square_field(field_mm, step))
+    geom = BeamGeometry(src, iso, square_beamlets(field_mm, step))
     prim, rows, vals = beam_dose(grid, pts, local, geom, model)
     dm = DoseMatrix(prim, _scatter_col(rows, vals, len(depths)), np.zeros(prim.shape[1], int),
                     geom.beamlets)
@@ -89,7 +84,7 @@ def test_peripheral_dose_follows_petti_2006(distance, published):
     grid = slab_grid([], depth_mm=150.0, half_width=60.0)
     x = 30.0 * 900.0 / 800.0 + distance  # the field edge at 10 cm depth, then outward
     pts = np.array([[x, 0.0, -100.0]])
-    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(60.0))
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_beamlets(60.0, 5.0))
     prim, rows, vals = beam_dose(grid, pts, np.ones(1), geom)
     dose = float(prim.sum()) + float(vals.sum())
     assert dose / 100.0 == pytest.approx(published / 100.0, rel=0.1)  # cGy per MU -> fraction
@@ -135,7 +130,7 @@ def test_dose_beyond_lung_exceeds_dose_beyond_water():
 def _penumbra(grid, rho):
     xs = np.arange(-40.0, 40.0, 0.5)
     pts = np.stack([xs, np.zeros_like(xs), np.full_like(xs, -50.0)], axis=1)
-    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(30.0))
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_beamlets(30.0, 5.0))
     prim, _, _ = beam_dose(grid, pts, np.full(xs.size, rho), geom, BeamModel(scatter=()))
     prof = np.asarray(prim.sum(axis=1)).ravel()
     prof /= prof.max()
@@ -156,7 +151,7 @@ def test_off_axis_scatter_is_low_but_present():
     grid = slab_grid([])
     xs = np.array([0.0, 60.0, 80.0, 110.0])
     pts = np.stack([xs, np.zeros_like(xs), np.full_like(xs, -50.0)], axis=1)
-    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_field(60.0))
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_beamlets(60.0, 5.0))
     prim, rows, vals = beam_dose(grid, pts, np.ones(4), geom)
     dm = DoseMatrix(prim, _scatter_col(rows, vals, 4), np.zeros(prim.shape[1], int), geom.beamlets)
     d = dm.dose(np.ones(prim.shape[1]))

@@ -77,13 +77,9 @@ def test_hard_anatomies(phantoms):
         dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
         return float(dist[ph.masks[organ]].min())
 
-    assert gap(phantoms["patient1"], "Ribs") <= ph_voxel(phantoms)
+    assert gap(phantoms["patient1"], "Ribs") <= phantoms["patient1"].spacing  # one voxel
     assert gap(phantoms["patient3"], "Heart") <= 10.0
     assert 60.0 <= phantoms["patient2"].volume_cc("Target") <= 100.0
-
-
-def ph_voxel(phantoms) -> float:
-    return max(ph.spacing for ph in phantoms.values())
 
 
 @pytest.mark.parametrize("name", list(PATIENTS))
