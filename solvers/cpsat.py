@@ -67,6 +67,14 @@ class OutOfTime(Exception):
     """The wall limit passed while the model was being built, or before a search could start."""
 
 
+# CP-SAT loads and presolves a model without looking at the clock between some steps: on the
+# largest model (300 beam nodes, ~450 k terms) a search ran 0.1-0.8 s past its limit, where the
+# Python build of the same model took 1.4-3.2 s, on this 2-core machine. The build's own time
+# is the machine- and load-aware estimate of that overrun: the search gets what is left less
+# this fraction of it, and is not started when that would leave it less than the overrun.
+PRESOLVE_OVERRUN_PER_BUILD_SECOND = 0.3
+
+
 def _check(deadline: float | None) -> None:
     if deadline is not None and time.perf_counter() >= deadline:
         raise OutOfTime
@@ -92,6 +100,7 @@ class _Model:
     Building counts against the wall limit: it stops with :class:`OutOfTime` at ``deadline``."""
 
     def __init__(self, inst: Instance, scale: float, cap: float | None, deadline: float | None):
+        self.started = time.perf_counter()
         self.inst = inst
         self.deadline = deadline
         self.scale = min(scale, safe_scale(inst, cap))
@@ -99,9 +108,13 @@ class _Model:
         self.beams = [int(b) for b in inst.beam_nodes]
         self.y = {b: self.m.new_bool_var(f"y{b}") for b in self.beams}
         self.m.add(sum(self.y.values()) == inst.n_beams)
-        self.obj: list = []
+        # the objective as parallel lists (variable index, coefficient), written straight into
+        # the model's proto by minimize(): cp_model's own minimize() of a 135 k-term sum took
+        # 0.8 s in one piece, and nothing could look at the clock inside it
+        self.obj_vars: list[int] = []
+        self.obj_coefs: list[int] = []
         for b in self.beams:
-            self.obj.append(self.coef(inst.beam_score[b]) * self.y[b])
+            self.add_cost(self.coef(inst.beam_score[b]), self.y[b])
         self.z: dict[tuple[int, int], cp_model.IntVar] = {}
         N = inst.n_beams
         if inst.spread_K > 0 and N >= 2:
@@ -116,21 +129,39 @@ class _Model:
                     s = float(inst.spread[i, j])
                     if cap is not None:
                         s = min(s, cap)
-                    self.obj.append(self.coef(s) * z)
+                    self.add_cost(self.coef(s), z)
             for i in self.beams:
                 _check(deadline)
                 terms = [self.z[min(i, j), max(i, j)] for j in self.beams if j != i]
                 self.m.add(sum(terms) == (N - 1) * self.y[i])
 
+    def add_cost(self, coef: int, var: cp_model.IntVar) -> None:
+        self.obj_vars.append(var.index)
+        self.obj_coefs.append(coef)
+
     def minimize(self, lower: float | None) -> None:
         """The objective, and with ``lower`` (a certified bound on the true objective) the cut
         objective >= lower: each of a solution's at most 2N + 1 + N(N - 1)/2 terms is rounded
         down by less than one unit, so the scaled cut stays valid."""
-        expr = sum(self.obj)
-        self.m.minimize(expr)
+        proto = self.m.proto
+        proto.clear_objective()
+        proto.objective.vars.extend(self.obj_vars)
+        proto.objective.coeffs.extend(self.obj_coefs)
         if lower is not None and math.isfinite(lower):
             N = self.inst.n_beams
-            self.m.add(expr >= self.coef(lower) - (2 * N + 1 + N * (N - 1) // 2))
+            cut = proto.constraints.add().linear
+            cut.vars.extend(self.obj_vars)
+            cut.coeffs.extend(self.obj_coefs)
+            rhs = self.coef(lower) - (2 * N + 1 + N * (N - 1) // 2)
+            cut.domain.extend([rhs, max(rhs, sum(c for c in self.obj_coefs if c > 0))])
+
+    def hint(self, values: list[tuple[cp_model.IntVar, int]]) -> None:
+        """Replace the solution hint; through the proto for the same reason as minimize()
+        (140 k add_hint calls took 1.1 s)."""
+        self.m.clear_hints()
+        hint = self.m.proto.solution_hint
+        hint.vars.extend([var.index for var, _ in values])
+        hint.values.extend([int(v) for _, v in values])
 
     def coef(self, v: float) -> int:
         return int(math.floor(v * self.scale))
@@ -317,7 +348,8 @@ class CpSatSolver(Solver):
                 extras["lazy_rounds"] = rounds
         except OutOfTime:
             status, seq = "unknown", None
-            extras["reason"] = "the wall limit passed while the model was being built or solved"
+            extras["reason"] = ("the wall limit passed while the model was being built, or too "
+                                "little was left for CP-SAT to load and presolve it")
         extras["stopped_by"] = tracker.stopped_by or ("time" if tracker.out_of_time() else "completed")
         if self.profile:  # the anytime picture: incumbent and bound against time
             profile += [[at - t0, what, v / self._model_scale] for at, what, v in self._events]
@@ -352,12 +384,16 @@ class CpSatSolver(Solver):
                              wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
 
     # ------------------------------------------------------------------------------------
-    def _run(self, model: cp_model.CpModel, tracker: Tracker, seed: int, log_lines: list[str]
-             ) -> tuple[cp_model.CpSolver, int]:
+    def _run(self, model: cp_model.CpModel, tracker: Tracker, seed: int, log_lines: list[str],
+             build_s: float) -> tuple[cp_model.CpSolver, int]:
         stop = tracker.stop
         left = tracker.remaining()
-        if left <= 0:
-            raise OutOfTime
+        if not math.isinf(left):
+            overrun = PRESOLVE_OVERRUN_PER_BUILD_SECOND * build_s
+            if left <= 2 * overrun:
+                tracker.stopped_by = "time"
+                raise OutOfTime
+            left -= overrun
         dtime = stop.deterministic_time
         if dtime is not None:  # a work budget: what earlier rounds used is spent
             dtime = max(1e-3, dtime - self._dtime_used)
@@ -402,7 +438,7 @@ class CpSatSolver(Solver):
                 if i != j and (inst.allowed[i, j] or free_return):
                     x[i, j] = m.new_bool_var(f"x{i}_{j}")
                     arcs.append((i, j, x[i, j]))
-                    mod.obj.append(mod.distance_cost(i, j) * x[i, j])
+                    mod.add_cost(mod.distance_cost(i, j), x[i, j])
         for b in mod.beams:
             arcs.append((b, b, mod.y[b].Not()))
         m.add_circuit(arcs)
@@ -418,17 +454,13 @@ class CpSatSolver(Solver):
         _check(mod.deadline)
         if warm is not None:
             chosen = set(warm)
-            for b in mod.beams:
-                m.add_hint(mod.y[b], b in chosen)
             path = [inst.home, *warm, inst.home]
             used = set(zip(path[:-1], path[1:], strict=True))
-            for key, lit in x.items():
-                m.add_hint(lit, key in used)
-            _check(mod.deadline)
-            for (i, j), z in mod.z.items():
-                m.add_hint(z, i in chosen and j in chosen)
+            mod.hint([*((mod.y[b], b in chosen) for b in mod.beams),
+                      *((lit, key in used) for key, lit in x.items()),
+                      *((z, i in chosen and j in chosen) for (i, j), z in mod.z.items())])
         _check(mod.deadline)
-        solver, code = self._run(m, tracker, seed, log_lines)
+        solver, code = self._run(m, tracker, seed, log_lines, time.perf_counter() - mod.started)
         if code == cp_model.INFEASIBLE:
             return "infeasible", None, None
         if code == cp_model.MODEL_INVALID:
@@ -461,7 +493,7 @@ class CpSatSolver(Solver):
                 twice = inst.return_home and inst.n_beams == 1 and home in (a, b)
                 x[a, b] = (m.new_int_var(0, 2, f"x{a}_{b}") if twice
                            else m.new_bool_var(f"x{a}_{b}"))
-                mod.obj.append(mod.coef(inst.dist[a, b]) * x[a, b])
+                mod.add_cost(mod.coef(inst.dist[a, b]), x[a, b])
         if not inst.return_home:
             for b in mod.beams:
                 x[b, end] = m.new_bool_var(f"x{b}_end")
@@ -471,21 +503,18 @@ class CpSatSolver(Solver):
             incident.setdefault(a, []).append(var)
             incident.setdefault(b, []).append(var)
         for b in mod.beams:
+            _check(mod.deadline)
             m.add(sum(incident.get(b, [])) == 2 * mod.y[b])
         m.add(sum(incident.get(home, [])) == 2)
         if not inst.return_home:
             m.add(sum(incident[end]) == 2)
         mod.minimize(self._lower)
+        _check(mod.deadline)
 
         def hint_from(values: dict[tuple[int, int], int], chosen: set[int]) -> None:
-            m.clear_hints()
-            for b in mod.beams:
-                m.add_hint(mod.y[b], b in chosen)
-            for key, var in x.items():
-                if key != (home, end):
-                    m.add_hint(var, values.get(key, 0))
-            for (i, j), z in mod.z.items():
-                m.add_hint(z, i in chosen and j in chosen)
+            mod.hint([*((mod.y[b], b in chosen) for b in mod.beams),
+                      *((var, values.get(key, 0)) for key, var in x.items() if key != (home, end)),
+                      *((z, i in chosen and j in chosen) for (i, j), z in mod.z.items())])
 
         if warm is not None:
             path = [home, *warm, home if inst.return_home else end]
@@ -494,6 +523,7 @@ class CpSatSolver(Solver):
                 key = (min(a, b), max(a, b))
                 vals[key] = vals.get(key, 0) + 1
             hint_from(vals, set(warm))
+        build_s = time.perf_counter() - mod.started  # later rounds add a few cuts to this model
         rounds = 0
         bound = None
         while True:
@@ -501,7 +531,11 @@ class CpSatSolver(Solver):
             if tracker.out_of_time() or (tracker.stop.deterministic_time is not None and
                                          self._dtime_used >= tracker.stop.deterministic_time):
                 return "unknown", None, bound, rounds
-            solver, code = self._run(m, tracker, seed, log_lines)
+            try:
+                solver, code = self._run(m, tracker, seed, log_lines, build_s)
+            except OutOfTime:  # too little left for another round: keep what earlier ones proved
+                tracker.stopped_by = "time"
+                return "unknown", None, bound, rounds
             if code == cp_model.INFEASIBLE:
                 return "infeasible", None, None, rounds
             if code == cp_model.MODEL_INVALID:

@@ -132,11 +132,12 @@ def test_solver_parameters_are_checked():
 
 def test_model_building_counts_against_the_wall_limit():
     """300 beam nodes, the largest exact model: the z variables alone are ~45,000; building
-    used to run past any limit."""
+    used to run past any limit, and CP-SAT's load and presolve of it past its own (a 3 s limit
+    took 4.05 s in CI). At 6 s the search starts, on what the build left it."""
     inst = random_instance(3, GeneratorConfig(n_beam_nodes=MAX_EXACT_BEAM_NODES, n_beams=25))
-    for limit in (1.0, 3.0):
+    for formulation, limit in (("circuit", 1.0), ("circuit", 3.0), ("lazy", 3.0), ("circuit", 6.0)):
         t0 = time.perf_counter()
-        s = make_solver("cpsat").solve(inst, Stop(time_limit_s=limit), 0)
+        s = make_solver("cpsat", formulation=formulation).solve(inst, Stop(time_limit_s=limit), 0)
         wall = time.perf_counter() - t0
         assert wall <= 1.1 * limit + 0.5, f"{wall:.2f} s for a {limit} s limit"
         assert s.extras["stopped_by"] == "time"
