@@ -41,6 +41,7 @@ import pandas as pd
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
+from ckboo.fingerprint import fingerprint, instance_files, relative
 from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
 from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
@@ -52,12 +53,12 @@ K_VALUES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02)
 BENCH = RESULTS_DIR / "bench"
 
 
-def sets() -> dict[str, list[Path]]:
-    out = {"validation": sorted((INSTANCES_DIR / "validation").glob("*.json")),
-           "test": sorted((INSTANCES_DIR / "test").glob("*.json"))}
-    out.update({p.stem: [p] for p in sorted((INSTANCES_DIR / "patients").glob("*.json"))})
+def sets() -> dict[str, Path]:
+    """Each set's name and where its instance files are (a folder, or one patient's file)."""
+    out = {"validation": INSTANCES_DIR / "validation", "test": INSTANCES_DIR / "test"}
+    out.update({p.stem: p for p in sorted((INSTANCES_DIR / "patients").glob("*.json"))})
     for d in sorted(p for p in (INSTANCES_DIR / "generalization").iterdir() if p.is_dir()):
-        out[d.name] = sorted(d.glob("*.json"))
+        out[d.name] = d
     return out
 
 
@@ -89,7 +90,8 @@ def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc:
 
 def families_part(ckpt: str, workers: int, methods=METHODS) -> pd.DataFrame | None:
     out = []
-    for name, files in sets().items():
+    for name, where in sets().items():
+        files = instance_files(where)
         df = solve(load_all(files), specs(ckpt, methods=methods), workers, name)
         if tuple(methods) != METHODS:  # a partial run fills the job store only
             continue
@@ -106,7 +108,8 @@ def families_part(ckpt: str, workers: int, methods=METHODS) -> pd.DataFrame | No
                         "beats_heuristic": float((part["objective"] < heur[part.index] - 1e-9).mean()),
                         "warned": int(part["warned"].sum()), "mean_time_s": part["time_s"].mean(),
                         "best_known_mean": ref[part.index].mean(),
-                        "best_known_source": "best_known.csv + this table" if best else "this table"})
+                        "best_known_source": "best_known.csv + this table" if best else "this table",
+                        "instances": relative(where), "instances_sha256": fingerprint(where)})
         row = {r["method"]: r for r in out if r["set"] == name}
         print(f"{name:<16} " + "  ".join(
             f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in METHODS))
@@ -160,7 +163,7 @@ def budget_part(ckpt: str, ks=(1, 2, 4, 8)) -> pd.DataFrame:
     dqn-search's rollout count k is chosen on validation (the mean at 0.2 s) among ``ks``,
     then used on every family."""
     stop = Stop(time_limit_s=0.2)
-    val = load_all(sets()["validation"])
+    val = load_all(instance_files(sets()["validation"]))
     by_k = {}
     for k in ks:
         df = solve(val, [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k}, stops=(stop,))],
@@ -169,9 +172,10 @@ def budget_part(ckpt: str, ks=(1, 2, 4, 8)) -> pd.DataFrame:
         print(f"0.2 s validation dqn-search k = {k}: {by_k[k]:.4f}")
     k_best = min(by_k, key=by_k.get)
     rows = []
-    for name, files in sets().items():
+    for name, where in sets().items():
         if name.startswith("patient") or name == "test":
             continue
+        files = instance_files(where)
         sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k_best}, stops=(stop,)),
               SolverSpec("heuristic-ls", stops=(stop,))]
         df = solve(load_all(files), sp, 1, f"0.2 s: {name}")

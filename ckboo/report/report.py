@@ -24,6 +24,7 @@ from typing import Any
 import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
+from ckboo.fingerprint import fingerprint
 from ckboo.paths import REPO_ROOT, RESULTS_DIR, output_file
 from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
@@ -306,15 +307,24 @@ def warnings_md(df: pd.DataFrame) -> list[str]:
                    "checkpoint's training domain."]
 
 
-def stale_sets(g: pd.DataFrame, df: pd.DataFrame) -> list[str]:
-    """Instances of this run whose row in the generalization table disagrees with this run's
-    objective for the same method: the table was made on other versions of those instances."""
+def stale_sets(g: pd.DataFrame, df: pd.DataFrame | None = None) -> list[str]:
+    """Sets of the generalization table made on other instance files than those on disk now:
+    the fingerprint it recorded differs from the files' (or it recorded none: tables from
+    before fingerprints), or, with ``df`` (this run's Table 1), a one-instance set's objective
+    disagrees with this run's for the same method."""
     out = []
-    for (inst, method), obj in df.set_index(["instance", "method"])["objective"].items():
-        part = g[(g["set"] == inst) & (g["method"] == method) & (g["n_instances"] == 1)]
-        if len(part) and pd.notna(obj) and abs(float(part["mean_objective"].iloc[0]) - obj) > 1e-6:
-            out.append(str(inst))
-    return sorted(set(out))
+    for name, part in g.groupby("set", sort=False):
+        recorded = part["instances_sha256"].iloc[0] if "instances_sha256" in part else None
+        where = part["instances"].iloc[0] if "instances" in part else None
+        if (not isinstance(recorded, str) or not isinstance(where, str)
+                or fingerprint(REPO_ROOT / where) != recorded):
+            out.append(str(name))
+    if df is not None:
+        for (inst, method), obj in df.set_index(["instance", "method"])["objective"].items():
+            part = g[(g["set"] == inst) & (g["method"] == method) & (g["n_instances"] == 1)]
+            if len(part) and pd.notna(obj) and abs(float(part["mean_objective"].iloc[0]) - obj) > 1e-6:
+                out.append(str(inst))
+    return list(dict.fromkeys(out))
 
 
 def generalization_md(path: Path, df: pd.DataFrame | None = None) -> list[str]:
@@ -323,16 +333,17 @@ def generalization_md(path: Path, df: pd.DataFrame | None = None) -> list[str]:
     if not path.is_file():
         return [f"Not run (`python scripts/bench_generalization.py` writes `{path.name}`)."]
     g = pd.read_csv(path)
-    stale = stale_sets(g, df) if df is not None else []
+    stale = stale_sets(g, df)
     methods = list(dict.fromkeys(g["method"]))
     header = ["Set", "n"] + [f"{m}" for m in methods]
     rows = []
     for name, part in g.groupby("set", sort=False):
         cells = {r.method: f"{r.mean_objective:.3f} ({100 * r.mean_gap:+.1f} %)" for r in part.itertuples()}
         rows.append([str(name), str(int(part["n_instances"].iloc[0]))] + [cells.get(m, "–") for m in methods])
-    warn = ([f"**Stale rows: {', '.join(stale)}.** Their objectives in this table differ from "
-             "Table 1's for the same methods, so they come from earlier versions of those "
-             "instances. Rerun `python scripts/bench_generalization.py`.", ""] if stale else [])
+    warn = ([f"**Stale rows: {', '.join(stale)}.** They were computed on other versions of those "
+             "instance files than the ones in `instances/` now (the files' fingerprint, or the "
+             "patients' objectives in Table 1, differ). Rerun "
+             "`python scripts/bench_generalization.py`.", ""] if stale else [])
     return (["Mean objective per set (mean gap to the best known in brackets), every method at its "
              "default work budget.", ""] + warn + _table(header, rows))
 

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from ckboo.cli import main
-from ckboo.paths import PATIENTS_DIR
+from ckboo.fingerprint import fingerprint
+from ckboo.paths import PATIENTS_DIR, REPO_ROOT
 from ckboo.report import paper, report
 from tests.conftest import assert_table1_recomputable
 
@@ -153,10 +154,17 @@ def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
     md = report.generalization_md(csv)
     assert "| M-300 | 50 | 10.500 (+4.0 %) |" in md
     assert report.generalization_md(tmp_path / "none.csv")[0].startswith("Not run")
+    # a table without the instance files' fingerprint is stale: it cannot say what it ran on
+    assert any("Stale rows: M-300" in line for line in md)
     # a single-instance set whose objective differs from this run's Table 1 is flagged stale
-    pd.DataFrame([{"set": "patient1", "method": "ils", "n_instances": 1, "mean_objective": 11.5,
-                   "mean_gap": 0.0}]).to_csv(csv, index=False)
+    where = "instances/patients/patient1.json"
+    row = {"set": "patient1", "method": "ils", "n_instances": 1, "mean_objective": 11.5,
+           "mean_gap": 0.0, "instances": where, "instances_sha256": fingerprint(REPO_ROOT / where)}
+    pd.DataFrame([row]).to_csv(csv, index=False)
     t1 = pd.DataFrame([{"instance": "patient1", "method": "ils", "objective": 10.7}])
     assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
     t1["objective"] = 11.5
     assert not any("Stale" in line for line in report.generalization_md(csv, t1))
+    # and so is one whose files changed since (another fingerprint recorded)
+    pd.DataFrame([{**row, "instances_sha256": "0" * 64}]).to_csv(csv, index=False)
+    assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))

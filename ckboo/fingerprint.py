@@ -1,0 +1,38 @@
+"""Fingerprints of instance files, so that a committed table can tell whether it was computed on
+the files that are on disk now. The fixed sets are regenerated when the generator's dose pool
+changes; a benchmark table made before that would otherwise go on being shown as current."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from ckboo.paths import REPO_ROOT
+
+
+def instance_files(path: Path) -> list[Path]:
+    """The instance files a set names: a folder's ``*.json`` (sorted), or the one file."""
+    return sorted(path.glob("*.json")) if path.is_dir() else [path]
+
+
+def fingerprint(path: Path) -> str:
+    """sha256 over the names and bytes of a set's instance files (a folder or one file); empty
+    when there are none."""
+    files = [f for f in instance_files(path) if f.is_file()]
+    if not files:
+        return ""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode("utf-8"))
+        h.update(b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def relative(path: Path) -> str:
+    """The path as written into a table: relative to the repository, with forward slashes."""
+    try:
+        return path.resolve().relative_to(REPO_ROOT.resolve()).as_posix()
+    except ValueError:
+        return path.as_posix()
