@@ -1,12 +1,15 @@
-"""Fingerprints of instance files, so that a committed table can tell whether it was computed on
-the files that are on disk now. The fixed sets are regenerated when the generator's dose pool
-changes; a benchmark table made before that would otherwise go on being shown as current."""
+"""Fingerprints of instance files, and a row-level check, so that a committed table can tell
+whether it was computed on the files that are on disk now. The fixed sets are regenerated when
+the generator's dose pool changes; a benchmark table made before that would otherwise go on
+being shown as current."""
 
 from __future__ import annotations
 
 import hashlib
 from pathlib import Path
 
+from ckboo.instance import Instance
+from ckboo.objective import SequenceError, evaluate
 from ckboo.paths import REPO_ROOT
 
 
@@ -36,3 +39,13 @@ def relative(path: Path) -> str:
         return path.resolve().relative_to(REPO_ROOT.resolve()).as_posix()
     except ValueError:
         return path.as_posix()
+
+
+def reevaluates(instance: Instance, sequence: str, objective: float) -> bool:
+    """Whether a table row's sequence (space-separated nodes) still gives its objective on
+    ``instance``: a row made on another version of the instance file almost never does."""
+    try:
+        here = evaluate(instance, [int(v) for v in str(sequence).split()]).total
+    except (SequenceError, ValueError):
+        return False
+    return abs(here - float(objective)) <= 1e-9 * max(1.0, abs(float(objective)))

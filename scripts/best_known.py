@@ -21,9 +21,9 @@ import pandas as pd
 
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
+from ckboo.fingerprint import reevaluates
 from ckboo.harness import SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
-from ckboo.objective import SequenceError, evaluate
 from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
 from ckboo.stop import Stop
 
@@ -70,14 +70,9 @@ def best_known(which: str, stall: int, workers: int) -> None:
             name = r["instance"]
             # a row from another version of the file (the sets are regenerated when the dose
             # pool changes) would bring a bound and a sequence that belong to other data
-            try:
-                here = evaluate(by_name[name], [int(v) for v in str(r["sequence"]).split()]).total
-            except SequenceError:
-                here = math.inf
-            if not abs(here - r["objective"]) <= 1e-9 * max(1.0, abs(r["objective"])):
+            if not reevaluates(by_name[name], r["sequence"], r["objective"]):
                 print(f"{name}: the row in {EXACT_TABLE.relative_to(REPO_ROOT)} is from another "
-                      f"version of the instance (objective {r['objective']:.6f} there, "
-                      f"{here:.6f} here): skipped")
+                      "version of the instance (its sequence no longer gives its objective): skipped")
                 continue
             if not math.isnan(r["bound"]):
                 old = df.loc[name, "bound"]

@@ -21,6 +21,8 @@ from pathlib import Path
 import pandas as pd
 
 from ckboo.atomic import write_text_atomic
+from ckboo.fingerprint import reevaluates
+from ckboo.instance import load_instance
 from ckboo.paths import REPO_ROOT
 from ckboo.report.report import budgets_text, fmt_number
 
@@ -73,6 +75,15 @@ def scaling_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _current(row: pd.Series) -> bool:
+    path = Path(str(row["instance_file"]))  # absolute where the sweep ran: look in this checkout
+    if "instances" in path.parts:
+        path = REPO_ROOT.joinpath(*path.parts[path.parts.index("instances"):])
+    if not path.is_file() or not isinstance(row["sequence"], str):
+        return False
+    return reevaluates(load_instance(path), row["sequence"], row["objective"])
+
+
 def exact_markdown(folder: Path) -> str:
     df = pd.read_csv(folder / "table1.csv", keep_default_na=False, na_values=[""])
     ex = df[df["solver"] == "cpsat"].set_index("instance")
@@ -83,6 +94,11 @@ def exact_markdown(folder: Path) -> str:
                 f"{info['execution']['workers']} workers).")
     else:
         head = f"From `{folder / 'table1.csv'}` (no run.json beside it)."
+    stale = [name for name in ex.index if not _current(ex.loc[name])]
+    if stale:
+        head += (f"\n\n**Stale: {len(stale)} of {len(ex)} rows ({', '.join(stale)}) were computed on "
+                 "other versions of their instance files** (their sequences no longer give these "
+                 "objectives on the files in `instances/` now). Rerun the sweep.")
     lines = [head, "",
              "| instance | cpsat 600 s objective | bound | proven gap | status | ils objective |",
              "|---|---:|---:|---:|---|---:|"]

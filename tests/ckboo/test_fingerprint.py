@@ -1,4 +1,4 @@
-from ckboo.fingerprint import fingerprint, instance_files, relative
+from ckboo.fingerprint import fingerprint, instance_files, reevaluates, relative
 from ckboo.paths import REPO_ROOT
 
 
@@ -22,3 +22,17 @@ def test_fingerprint_follows_names_and_bytes_of_the_set(tmp_path):
 
 def test_relative_paths_are_repository_relative():
     assert relative(REPO_ROOT / "instances" / "validation") == "instances/validation"
+
+
+def test_a_row_reevaluates_only_on_the_instance_it_was_made_on():
+    from ckboo.generator import GeneratorConfig, random_instance
+    from ckboo.objective import evaluate
+
+    cfg = GeneratorConfig(n_beam_nodes=20, n_beams=5)
+    inst, other = random_instance(1, cfg), random_instance(2, cfg)
+    seq = [int(b) for b in inst.beam_nodes[:5]]
+    text, obj = " ".join(map(str, seq)), evaluate(inst, seq).total
+    assert reevaluates(inst, text, obj)
+    assert not reevaluates(other, text, obj)  # another version of the "same" instance
+    assert not reevaluates(inst, text, obj + 1e-6)
+    assert not reevaluates(inst, "999 1 2 3 4", obj) and not reevaluates(inst, "", obj)
