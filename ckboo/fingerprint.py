@@ -49,3 +49,21 @@ def reevaluates(instance: Instance, sequence: str, objective: float) -> bool:
     except (SequenceError, ValueError):
         return False
     return abs(here - float(objective)) <= 1e-9 * max(1.0, abs(float(objective)))
+
+
+def current_best_known(csv: Path) -> dict[str, float]:
+    """The rows of a ``best_known.csv`` (``scripts/best_known.py``) whose sequence still gives
+    their objective on the instance file beside it: instance name -> objective. Rows made on an
+    earlier version of a file are left out, so no gap is ever measured against them."""
+    import pandas as pd
+
+    from ckboo.instance import load_instance
+
+    if not csv.is_file():
+        return {}
+    out = {}
+    for r in pd.read_csv(csv, keep_default_na=False).itertuples():
+        f = csv.parent / f"{r.instance}.json"
+        if f.is_file() and reevaluates(load_instance(f), r.sequence, r.objective):
+            out[str(r.instance)] = float(r.objective)
+    return out

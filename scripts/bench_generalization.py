@@ -41,7 +41,7 @@ import pandas as pd
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
-from ckboo.fingerprint import fingerprint, instance_files, relative
+from ckboo.fingerprint import current_best_known, fingerprint, instance_files, relative
 from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
 from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
@@ -63,11 +63,8 @@ def sets() -> dict[str, Path]:
 
 
 def best_known_file(files: list[Path]) -> dict[str, float]:
-    f = files[0].parent / "best_known.csv"
-    if not f.is_file():
-        return {}
-    df = pd.read_csv(f)
-    return dict(zip(df["instance"], df["objective"], strict=True))
+    """The set's best_known.csv, the rows that are current for its files only."""
+    return current_best_known(files[0].parent / "best_known.csv")
 
 
 def specs(ckpt: str, stop: Stop | None = None, methods=METHODS) -> list[SolverSpec]:

@@ -24,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
-from ckboo.fingerprint import fingerprint
+from ckboo.fingerprint import current_best_known, fingerprint
 from ckboo.paths import REPO_ROOT, RESULTS_DIR, output_file
 from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
@@ -430,13 +430,15 @@ MAX_TRAJECTORY_FIGURES = 12
 
 
 def best_known_validation(path: Path | None = None) -> float | None:
-    """Mean best-known objective of the validation set (``scripts/best_known.py``), if computed."""
+    """Mean best-known objective of the validation set (``scripts/best_known.py``), if it is
+    computed for every instance file there now (rows from earlier versions do not count)."""
     from ckboo.paths import INSTANCES_DIR
 
     p = path or INSTANCES_DIR / "validation" / "best_known.csv"
-    if not p.is_file():
+    known = current_best_known(p)
+    if not known or len(known) < len(list(p.parent.glob("*.json"))):
         return None
-    return float(pd.read_csv(p)["objective"].mean())
+    return sum(known.values()) / len(known)
 
 
 def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:

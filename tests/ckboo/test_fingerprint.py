@@ -36,3 +36,23 @@ def test_a_row_reevaluates_only_on_the_instance_it_was_made_on():
     assert not reevaluates(other, text, obj)  # another version of the "same" instance
     assert not reevaluates(inst, text, obj + 1e-6)
     assert not reevaluates(inst, "999 1 2 3 4", obj) and not reevaluates(inst, "", obj)
+
+
+def test_best_known_rows_count_only_for_the_files_they_were_made_on(tmp_path):
+    from ckboo.fingerprint import current_best_known
+    from ckboo.generator import GeneratorConfig, random_instance
+    from ckboo.instance import save_instance
+    from ckboo.objective import evaluate
+
+    cfg = GeneratorConfig(n_beam_nodes=20, n_beams=5)
+    rows = ["instance,objective,method,sequence,bound"]
+    for k in (1, 2):
+        inst = random_instance(k, cfg).with_changes(name=f"val-{k:03d}")
+        seq = [int(b) for b in inst.beam_nodes[:5]]
+        rows.append(f"{inst.name},{evaluate(inst, seq).total!r},ils,{' '.join(map(str, seq))},")
+        save_instance(inst if k == 1 else random_instance(7, cfg).with_changes(name=inst.name),
+                      tmp_path / f"{inst.name}.json")  # val-002's file changed since
+    (tmp_path / "best_known.csv").write_text("\n".join(rows) + "\n")
+    known = current_best_known(tmp_path / "best_known.csv")
+    assert list(known) == ["val-001"]
+    assert current_best_known(tmp_path / "missing.csv") == {}
