@@ -8,7 +8,9 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ckboo.instance import Instance
+import pandas as pd
+
+from ckboo.instance import Instance, load_instance
 from ckboo.objective import SequenceError, evaluate
 from ckboo.paths import REPO_ROOT
 
@@ -55,10 +57,6 @@ def current_best_known(csv: Path) -> dict[str, float]:
     """The rows of a ``best_known.csv`` (``scripts/best_known.py``) whose sequence still gives
     their objective on the instance file beside it: instance name -> objective. Rows made on an
     earlier version of a file are left out, so no gap is ever measured against them."""
-    import pandas as pd
-
-    from ckboo.instance import load_instance
-
     if not csv.is_file():
         return {}
     out = {}
