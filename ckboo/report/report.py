@@ -322,7 +322,9 @@ def stale_sets(g: pd.DataFrame, df: pd.DataFrame | None = None) -> list[str]:
     if df is not None:
         for (inst, method), obj in df.set_index(["instance", "method"])["objective"].items():
             part = g[(g["set"] == inst) & (g["method"] == method) & (g["n_instances"] == 1)]
-            if len(part) and pd.notna(obj) and abs(float(part["mean_objective"].iloc[0]) - obj) > 1e-6:
+            # the table is written to 6 significant digits: agree to that
+            if len(part) and pd.notna(obj) and (abs(float(part["mean_objective"].iloc[0]) - obj)
+                                                > 1e-5 * max(1.0, abs(obj))):
                 out.append(str(inst))
     return list(dict.fromkeys(out))
 
