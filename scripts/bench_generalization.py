@@ -137,7 +137,7 @@ def plot(g: pd.DataFrame, path: Path) -> None:
 
 
 def ksweep_part(ckpt: str, workers: int) -> pd.DataFrame:
-    base = load_all(sorted((INSTANCES_DIR / "validation").glob("*.json")))
+    base = load_all(instance_files(sets()["validation"]))
     rows = []
     for K in K_VALUES:
         items = [LoadedInstance(it.path, it.instance.with_changes(spread_K=K,
@@ -197,7 +197,7 @@ def threads_part(ckpt: str) -> pd.DataFrame:
     from solvers.dqn import INFERENCE_THREADS, _network
 
     net = _network(ckpt)
-    insts = [load_instance(p) for p in sorted((INSTANCES_DIR / "validation").glob("*.json"))[:20]]
+    insts = [load_instance(p) for p in instance_files(sets()["validation"])[:20]]
     default = torch.get_num_threads()
 
     def median_time(threads: int) -> float:
