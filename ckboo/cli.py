@@ -30,6 +30,7 @@ from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names, solvers_with_role
 from ckboo.report import report
 from ckboo.stop import Stop
+from ckboo.threads import cores
 
 PAPER_EXACT_TIME_LIMIT = 3600.0
 EXIT_BAD_USAGE = 2
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"output directory (default {RESULTS_DIR})")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="run jobs in N local processes (default 1: in this process)")
+    p.add_argument("--threads", type=int, default=None, metavar="T",
+                   help="threads per job (CP-SAT workers, torch threads); default: the cores "
+                        "divided by --workers. A timing study beside other work needs it set")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="send the jobs to this Dask distributed scheduler instead")
     p.add_argument("--wall-cap", type=float, default=DEFAULT_SAFETY_CAP_S, metavar="S",
@@ -93,6 +97,8 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--seed must be an integer in [0, 2^31) (value: {args.seed})")
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1 (value: {args.workers})")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1 (value: {args.threads})")
     if args.scheduler is not None and not args.scheduler.strip():
         raise UsageError("--scheduler: empty address")
     if not str(args.out).strip():
@@ -184,7 +190,8 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
     jobs = harness.make_jobs(items, specs, seeds, wall_cap_s=wall_cap)
     n_jobs = len({j.key for j in jobs})
     try:
-        executor = make_executor(args.workers, args.scheduler, safety_cap_s=wall_cap)
+        executor = make_executor(args.workers, args.scheduler, safety_cap_s=wall_cap,
+                                 threads=args.threads)
     except OSError as exc:
         print(f"compare.py: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
@@ -239,6 +246,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
                            files=[*names, "run.json"], exit_code=code, out_dir=out,
                            execution={"executor": getattr(executor, "name", "serial"),
                                       "workers": getattr(executor, "workers", 1),
+                                      "threads_per_job": getattr(executor, "threads", None) or cores(),
                                       "jobs": n_jobs,
                                       "computed": result.computed, "reused": result.reused})
     rel = {k: [str(Path(f).relative_to(out)) for f in v] for k, v in report_figures.items()}

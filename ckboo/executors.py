@@ -205,12 +205,13 @@ class DaskExecutor:
 
 
 def make_executor(workers: int = 1, scheduler: str | None = None,
-                  safety_cap_s: float = DEFAULT_SAFETY_CAP_S):
+                  safety_cap_s: float = DEFAULT_SAFETY_CAP_S, threads: int | None = None):
+    """``threads`` per job; default: the cores divided by ``workers`` (1 on a Dask cluster)."""
     if scheduler:
-        return DaskExecutor(scheduler, safety_cap_s=safety_cap_s)
+        return DaskExecutor(scheduler, threads=threads or 1, safety_cap_s=safety_cap_s)
     if workers == 1:
-        return SerialExecutor()
-    return ProcessExecutor(workers, safety_cap_s=safety_cap_s)
+        return SerialExecutor(threads)
+    return ProcessExecutor(workers, threads=threads, safety_cap_s=safety_cap_s)
 
 
 __all__ = ["DaskExecutor", "ProcessExecutor", "SerialExecutor", "make_executor"]

@@ -110,6 +110,7 @@ class Args:
     margin_weight: float = 1.0
     pretrain_updates: int = 1500  # 3000 plateaued at ~2500 at 100 nodes; the family costs 2x per update
     workers: int = 2  # processes for the demonstrations
+    threads: int = 2  # torch threads (1 leaves a core free: 2 beside a busy process run ~4x slower)
     # evaluation (validation only: test, generalization and patients stay held out)
     eval_every_rounds: int = 10
     val_size: int = 100
@@ -176,7 +177,7 @@ def train(a: Args) -> dict:
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     g = torch.Generator().manual_seed(a.seed)
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     cfg = ModelConfig(dim=a.dim, heads=a.heads, layers=a.layers, ffn=a.ffn, residual=a.residual,
                       reward_scale=a.reward_scale, correction=a.correction)
     net = QNetwork(cfg)

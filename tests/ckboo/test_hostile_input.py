@@ -245,6 +245,7 @@ BAD_ARGS = {
     "empty patients": (["--patients", " , "], "--patients: empty"),
     "empty out": (["--out", ""], "--out: empty"),
     "zero workers": (["--workers", "0"], "--workers"),
+    "zero threads": (["--threads", "0"], "--threads"),
     "unknown solver": (["--solvers", "heuristic,gurobi"], "gurobi"),
 }
 

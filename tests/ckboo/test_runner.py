@@ -149,6 +149,30 @@ def test_parallel_workers_give_the_serial_table(inst_dir, tmp_path):
     pd.testing.assert_frame_equal(_table(tmp_path / "one"), _table(tmp_path / "two"))
 
 
+def test_threads_per_job_is_set_and_recorded(inst_dir, tmp_path, monkeypatch):
+    """--threads reaches every job (a timing study beside other work sets it) and run.json says
+    what the jobs had; without it a serial run's jobs get every core."""
+    import ckboo.executors as executors
+    from ckboo.threads import cores
+
+    seen: list[int | None] = []
+    real_execute = executors.execute
+
+    def recording_execute(job, threads=None):
+        seen.append(threads)
+        return real_execute(job, threads)
+
+    monkeypatch.setattr(executors, "execute", recording_execute)
+    args = ["--instances", str(inst_dir), "--solvers", "heuristic", "--no-fmo", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "one"), "--threads", "1"]) == 0
+    assert seen and set(seen) == {1}
+    info = json.loads((tmp_path / "one" / "run.json").read_text())
+    assert info["execution"]["threads_per_job"] == 1
+    assert main([*args, "--out", str(tmp_path / "all")]) == 0
+    info = json.loads((tmp_path / "all" / "run.json").read_text())
+    assert info["execution"]["threads_per_job"] == cores()
+
+
 @pytest.fixture
 def misbehaving(monkeypatch):
     """'sleepy' and 'crasher' registered here and, through CKBOO_PLUGINS, in spawned workers;
