@@ -90,8 +90,12 @@ def exact_markdown(folder: Path) -> str:
     ils = df[df["solver"] == "ils"].set_index("instance")
     if (folder / "run.json").is_file():
         info = json.loads((folder / "run.json").read_text())
+        ex_info = info["execution"]
+        workers, threads = ex_info["workers"], ex_info.get("threads_per_job")
+        per_job = f", {threads} thread{'s' if threads != 1 else ''} per job" if threads else ""
         head = (f"Produced by `{info['command']}` ({info['wall_s']['total'] / 60:.0f} min, "
-                f"{info['execution']['workers']} workers).")
+                f"{workers} worker{'s' if workers != 1 else ''}{per_job}, commit "
+                f"`{str(info.get('git', {}).get('commit', ''))[:12]}`).")
     else:
         head = f"From `{folder / 'table1.csv'}` (no run.json beside it)."
     stale = [name for name in ex.index if not _current(ex.loc[name])]
