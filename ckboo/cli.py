@@ -30,7 +30,6 @@ from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names, solvers_with_role
 from ckboo.report import report
 from ckboo.stop import Stop
-from ckboo.threads import cores
 
 PAPER_EXACT_TIME_LIMIT = 3600.0
 EXIT_BAD_USAGE = 2
@@ -246,7 +245,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
                            files=[*names, "run.json"], exit_code=code, out_dir=out,
                            execution={"executor": getattr(executor, "name", "serial"),
                                       "workers": getattr(executor, "workers", 1),
-                                      "threads_per_job": getattr(executor, "threads", None) or cores(),
+                                      "threads_per_job": executor.threads,
                                       "jobs": n_jobs,
                                       "computed": result.computed, "reused": result.reused})
     rel = {k: [str(Path(f).relative_to(out)) for f in v] for k, v in report_figures.items()}

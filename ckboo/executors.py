@@ -45,7 +45,7 @@ class SerialExecutor:
     workers = 1
 
     def __init__(self, threads: int | None = None):
-        self.threads = threads
+        self.threads = threads or threads_per_job(self.workers)
 
     def run(self, jobs: Sequence[Job], done: Done) -> None:
         for job in jobs:
