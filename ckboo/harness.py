@@ -280,14 +280,18 @@ def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
 
 def _proven_gaps(rows: list[dict[str, Any]], instances: Mapping[str, Instance]) -> None:
     """Every row with an objective gets the best certified bound known for its instance and its gap
-    to it: the instance's own bound (:func:`ckboo.bounds.instance_bound`) or a bound an exact
+    to it: the instance's own bound (:func:`ckboo.lp_bounds.reporting_bound`: the pair LP or the
+    solver-free bounds, whichever is higher) or a bound an exact
     solver proved in this run (its row's ``extras``), whichever is higher; ``bound_source``
     says which, so that the number can be recomputed from the instance file or that row."""
-    from ckboo.bounds import instance_bound
+    from tqdm import tqdm
+
+    from ckboo.lp_bounds import reporting_bound
 
     best: dict[str, tuple[float, str]] = {}
-    for name, inst in instances.items():
-        b = instance_bound(inst)
+    for name, inst in tqdm(instances.items(), desc="bounds", unit="instance", leave=False,
+                           disable=len(instances) < 10):
+        b = reporting_bound(inst)
         best[name] = (b.value, b.method)
     for row in rows:
         own = row.get("bound")

@@ -42,6 +42,7 @@ from ckboo.planning.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
 from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
 from ckboo.planning.patients import OARS, PatientData, RowSet
 
+CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination
 N_FRACTIONS = 5  # assumed fractionation of the paper's 60 Gy / 50 Gy lung plans
 
 
@@ -163,25 +164,34 @@ def solve_penalized(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
     mu = proto.mu_weight / n
     sw = proto.smooth_weight / max(Dm.shape[0], 1)
     if proto.backend == "clarabel":
+        # The dose of the penalized rows is a variable of its own (in units of Rx), defined once
+        # by d = (P x + S t) / rx: the target's under- and over-dose penalties share it instead of
+        # each carrying P's rows, which halves the constraint matrix (1.7 M nonzeros instead of
+        # 2.7 M on a 25-beam plan) and the fill of the KKT factorization, and keeps its entries
+        # of order one. What is left is intrinsic to an interior-point method on this engine: the
+        # beamlet block of the KKT system is dense (every target voxel sees ~30 beamlets of each
+        # beam), so each iteration factors a dense n x n block.
         x = cp.Variable(n, nonneg=True)
         t = cp.Variable(B.shape[0])
-        d = P @ x + S @ t
-        cons = [t == B @ x]
+        d = cp.Variable(P.shape[0])
+        cons = [d == (P / rx) @ x + (S / rx) @ t, t == B @ x]
         obj = []
         for p, idx, w in terms:
-            di = d[idx]
-            gap = (p.threshold_gy - di) if p.kind == "under" else (di - p.threshold_gy)
+            thr = p.threshold_gy / rx
             r = cp.Variable(idx.size, nonneg=True)  # the positive part, as a linear epigraph
-            cons.append(r >= gap)
-            obj.append(p.weight / rx**2 * cp.sum_squares(cp.multiply(np.sqrt(w), r)))
+            cons.append(r >= (thr - d[idx]) if p.kind == "under" else r >= (d[idx] - thr))
+            obj.append(p.weight * cp.sum_squares(cp.multiply(np.sqrt(w), r)))
         obj.append(mu * cp.sum(x))
         if Dm.shape[0]:
             obj.append(sw * cp.sum_squares(Dm @ x))
-        cons += [d[idx] <= lim for idx, lim in hard]
+        cons += [d[idx] <= lim / rx for idx, lim in hard]
         if upper is not None:
             cons.append(x <= upper)
         prob = cp.Problem(cp.Minimize(cp.sum(obj)), cons)
-        prob.solve(solver=cp.CLARABEL)
+        # a relative gap of 1e-6 is 1,000 times tighter than the 0.1 % certification needs and
+        # saves the last iterations of Clarabel's default 1e-8
+        prob.solve(solver=cp.CLARABEL, tol_gap_rel=CLARABEL_GAP_REL, tol_gap_abs=1e-10,
+                   tol_feas=1e-7)
         if x.value is None:
             return np.zeros(n), str(prob.status), float("inf")
         return np.clip(np.asarray(x.value), 0, upper), str(prob.status), float(prob.value)

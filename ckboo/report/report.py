@@ -398,8 +398,9 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         src = next((str(v) for v in rows.get("bound_source", pd.Series(dtype=str)) if isinstance(v, str)),
                    "none")
         L += [f"Proven gap: each row's objective against the best certified lower bound on this "
-              f"instance, {fmt_number(bound, '.3f')}, from {src} (`qcr`: the convex "
-              "reformulation bound of `ckboo/bounds.py`, recomputable from the instance file; a "
+              f"instance, {fmt_number(bound, '.3f')}, from {src} (`pair-lp`: the LP over chosen "
+              "pairs of `ckboo/lp_bounds.py`; `qcr`: the convex reformulation bound of "
+              "`ckboo/bounds.py`; both recomputable from the instance file; a "
               "solver name: the bound that solver proved in this run). `routing` (OR-Tools) "
               "cannot see the spread term; its row is scored with the full objective.", "",
               "Derived: treatment time and objective relative to the clinical path and the exact "

@@ -12,6 +12,7 @@ import pytest
 from ckboo.bounds import combinatorial_bound, instance_bound, qcr_bound
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.instance import Instance, load_instance
+from ckboo.lp_bounds import reporting_bound
 from ckboo.objective import evaluate
 from ckboo.paths import INSTANCES_DIR
 
@@ -121,8 +122,8 @@ def test_every_row_carries_a_bound_that_recomputes_from_its_source(tmp_path, cap
             assert pd.isna(r.bound) and pd.isna(r.gap)
             continue
         inst = load_instance(r.instance_file)
-        if r.bound_source in ("qcr", "combinatorial", "enumeration"):
-            assert r.bound == instance_bound(inst).value
+        if r.bound_source in ("qcr", "combinatorial", "enumeration", "pair-lp"):
+            assert r.bound == reporting_bound(inst).value
         else:  # a solver's own proven bound, from its row in this run
             own = df[(df.instance == r.instance) & (df.method == r.bound_source)].iloc[0]
             assert r.bound == json.loads(own.extras)["bound"]

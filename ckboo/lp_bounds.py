@@ -1,0 +1,308 @@
+"""A linear-programming lower bound that couples the route to the selection: the ``pair-lp``
+bound, certified by weak duality.
+
+The solver-free bounds of :mod:`ckboo.bounds` charge every chosen beam half its two cheapest legs
+to *any* node, chosen or not, and convexify the spread with a uniform shift. On patient1 that
+loses 0.5 of travel and 1.4 of spread against the best known plan (bound 9.11 against 10.70).
+This LP sees which pairs are chosen together:
+
+    y_i       beam i is chosen                       sum_i y_i = N
+    Y_ij      beams i and j are both chosen (i < j)  sum_{j != i} Y_ij = (N - 1) y_i,
+                                                      Y_ij <= y_i, Y_ij <= y_j, Y_ij >= y_i + y_j - 1
+    X_ij      the route uses edge ij (allowed only)  X_ij <= Y_ij   (an edge needs both ends)
+    h_i       the route uses home-i (allowed only)   h_i <= y_i,  sum_i h_i = 2 (closed) or 1 (open)
+    degree    sum_j X_ij + h_i = 2 y_i (closed);  = 2 y_i - e_i with sum e = 1, e_i <= y_i (open)
+
+    minimize  sum_i f_i y_i + sum_{i<j} s_ij Y_ij + sum_{i<j} d_ij X_ij + sum_i d_hi h_i
+
+Every sequence gives a feasible 0/1 point of the same cost, so the LP optimum is a lower bound.
+It is the first level of the Sherali-Adams (RLT) hierarchy on the cardinality constraint, with
+the fractional 2-matching (degree) relaxation of the route restricted to chosen pairs.
+
+The value reported is not the LP solver's objective but the Lagrangian dual value of the
+multipliers it returns, recomputed here: for any multipliers (the inequalities' clipped at the
+right sign) and the 0..1 box every variable lives in,
+
+    L(eta, nu) = -eta' b_eq - nu' b_ub + sum_k min over v_k in [0, 1] of (c + A_eq' eta + A_ub' nu)_k v_k
+
+is below the LP optimum by weak duality. So the bound is valid however accurately the LP was
+solved; a poor solve only makes it weaker. It is rounded down to 1e-6.
+
+Why a module of its own: :mod:`ckboo.bounds` is part of the solving code (CP-SAT uses it as
+a cut), so editing it re-keys every stored job. This bound is used where a table's proven gap is
+computed (the harness, the benchmarks); wiring it into CP-SAT is a change to a solver.
+
+Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
+HiGHS (dual simplex, one thread: deterministic) solves it in about 1 s. The LP grows with the
+square of the node count: beyond ``MAX_BEAMS`` beams it is not built (the row keeps the
+solver-free bound), so that the bound stays a function of the instance, not of the machine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy
+import scipy.sparse as sp
+
+from ckboo.atomic import write_text_atomic
+from ckboo.bounds import Bound, _enumerated, _floor, instance_bound
+from ckboo.instance import Instance
+from ckboo.paths import REPO_ROOT
+
+MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
+CACHE_DIR = REPO_ROOT / ".cache" / "bounds"  # not in git: a bound is recomputed from the instance
+
+
+def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
+    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e], every variable in [0, 1]."""
+    B, home, N = inst.beam_nodes, inst.home, inst.n_beams
+    n = len(B)
+    iu, ju = np.triu_indices(n, 1)
+    npair = iu.size
+    # X is undirected: an edge may be used in either allowed direction, at the cheaper one's cost
+    ok = inst.allowed | inst.allowed.T
+    dist = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
+                      np.where(inst.allowed.T, inst.dist.T, np.inf))
+    allowed = ok[np.ix_(B, B)][iu, ju]
+    xi, xj = iu[allowed], ju[allowed]
+    nx = xi.size
+    hb = np.flatnonzero(ok[home, B])  # beams with an allowed edge to home
+    nh = hb.size
+    closed = inst.return_home
+    ne = 0 if closed else n
+    oy, oY, oX, oh, oe = 0, n, n + npair, n + npair + nx, n + npair + nx + nh
+    nv = oe + ne
+
+    c = np.zeros(nv)
+    c[oy:oY] = inst.beam_score[B]
+    c[oY:oX] = inst.spread[np.ix_(B, B)][iu, ju]
+    c[oX:oh] = dist[np.ix_(B, B)][xi, xj]
+    c[oh:oe] = dist[home, B[hb]]
+
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    r = 0
+
+    def add(row: np.ndarray, col: np.ndarray, val: float | np.ndarray) -> None:
+        rows.append(row)
+        cols.append(col)
+        vals.append(np.broadcast_to(np.asarray(val, dtype=float), row.shape))
+
+    # inequalities (<= b_ub)
+    p = np.arange(npair)
+    add(r + p, oY + p, 1.0)
+    add(r + p, oy + iu, -1.0)  # Y_ij - y_i <= 0
+    r += npair
+    add(r + p, oY + p, 1.0)
+    add(r + p, oy + ju, -1.0)  # Y_ij - y_j <= 0
+    r += npair
+    add(r + p, oY + p, -1.0)
+    add(r + p, oy + iu, 1.0)
+    add(r + p, oy + ju, 1.0)  # y_i + y_j - Y_ij <= 1
+    b_ub = [np.zeros(2 * npair), np.ones(npair)]
+    r += npair
+    q = np.arange(nx)
+    pair_of_x = np.flatnonzero(allowed)
+    add(r + q, oX + q, 1.0)
+    add(r + q, oY + pair_of_x, -1.0)  # X_ij - Y_ij <= 0
+    r += nx
+    k = np.arange(nh)
+    add(r + k, oh + k, 1.0)
+    add(r + k, oy + hb, -1.0)  # h_i - y_i <= 0
+    r += nh
+    b_ub += [np.zeros(nx + nh)]
+    if not closed:
+        k = np.arange(n)
+        add(r + k, oe + k, 1.0)
+        add(r + k, oy + k, -1.0)  # e_i - y_i <= 0
+        r += n
+        b_ub += [np.zeros(n)]
+    A_ub = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(r, nv))
+    b_ub_v = np.concatenate(b_ub)
+
+    rows, cols, vals = [], [], []
+    r = 0
+    add(np.zeros(n, dtype=np.int64), oy + np.arange(n), 1.0)  # sum y = N
+    r += 1
+    add(r + iu, oY + p, 1.0)
+    add(r + ju, oY + p, 1.0)
+    add(r + np.arange(n), oy + np.arange(n), -(N - 1.0))  # sum_j Y_ij - (N - 1) y_i = 0
+    r += n
+    add(r + xi, oX + q, 1.0)
+    add(r + xj, oX + q, 1.0)
+    add(r + hb, oh + np.arange(nh), 1.0)
+    add(r + np.arange(n), oy + np.arange(n), -2.0)  # degree: sum X + h - 2 y (+ e) = 0
+    if not closed:
+        add(r + np.arange(n), oe + np.arange(n), 1.0)
+    r += n
+    add(np.full(nh, r), oh + np.arange(nh), 1.0)  # home's degree
+    r += 1
+    b_eq = [float(N), *np.zeros(2 * n), 2.0 if closed else 1.0]
+    if not closed:
+        add(np.full(n, r), oe + np.arange(n), 1.0)  # one beam ends the path
+        r += 1
+        b_eq.append(1.0)
+    A_eq = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(r, nv))
+    return c, A_ub, b_ub_v, A_eq, np.asarray(b_eq)
+
+
+def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
+               ) -> tuple[float, float]:
+    """Weak duality for min c'v over lo <= A v <= hi, 0 <= v <= 1: for any row multipliers
+    ``lam`` (clipped to the signs the rows allow: <= 0 where lo = -inf, >= 0 where hi = +inf),
+
+        c'v = (c - A' lam)'v + lam'(A v) >= sum_k min(0, (c - A' lam)_k) + sum_r min(lam_r lo_r, lam_r hi_r).
+
+    Returns (value, magnitude of the terms, for rounding)."""
+    lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
+    lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
+    with np.errstate(invalid="ignore"):
+        row = np.minimum(np.where(lam != 0, lam * lo, 0.0), np.where(lam != 0, lam * hi, 0.0))
+    red = c - A.T @ lam
+    value = float(row.sum()) + float(np.minimum(red, 0.0).sum())
+    magnitude = float(np.abs(lam).sum() + np.abs(c).sum())
+    return value, magnitude
+
+
+def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
+    """The model as (c, A, lo, hi): lo <= A v <= hi."""
+    c, A_ub, b_ub, A_eq, b_eq = _model(inst)
+    A = sp.vstack([A_ub, A_eq]).tocsr()
+    return c, A, np.r_[np.full(b_ub.size, -np.inf), b_eq], np.r_[b_ub, b_eq]
+
+
+def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
+    """A HiGHS instance holding the LP: one thread, fixed seed, dual simplex (deterministic, and
+    warm-started from its basis when cut rows are added)."""
+    import highspy  # tested: imports before or after OR-Tools alike (highspy 1.16, ortools 9.15)
+
+    h = highspy.Highs()
+    for k, v in (("output_flag", False), ("threads", 1), ("random_seed", 0), ("solver", "simplex"),
+                 ("simplex_strategy", 1)):
+        h.setOptionValue(k, v)
+    csc = A.tocsc()
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = A.shape[1], A.shape[0]
+    lp.col_cost_ = c
+    lp.col_lower_, lp.col_upper_ = np.zeros(A.shape[1]), np.ones(A.shape[1])
+    inf = highspy.kHighsInf
+    lp.row_lower_ = np.where(np.isinf(lo), -inf, lo)
+    lp.row_upper_ = np.where(np.isinf(hi), inf, hi)
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    lp.a_matrix_.start_, lp.a_matrix_.index_ = csc.indptr, csc.indices
+    lp.a_matrix_.value_ = csc.data
+    h.passModel(lp)
+    return h
+
+
+def _triangle_cuts(inst: Instance, v: np.ndarray, limit: int) -> sp.csr_matrix:
+    """The ``limit`` most violated triangle inequalities Y_ij + Y_ik - Y_jk <= y_i (valid: on
+    0/1 points, i and j chosen and i and k chosen mean j and k are chosen), as rows over v."""
+    n = len(inst.beam_nodes)
+    iu, ju = np.triu_indices(n, 1)
+    pid = np.zeros((n, n), dtype=np.int64)
+    pid[iu, ju] = pid[ju, iu] = np.arange(iu.size)
+    y = v[:n]
+    Y = np.zeros((n, n))
+    Y[iu, ju] = v[n:n + iu.size]
+    Y += Y.T
+    viol = Y[:, iu] + Y[:, ju] - Y[iu, ju][None, :] - y[:, None]  # row i, pair (j, k)
+    viol[iu, np.arange(iu.size)] = viol[ju, np.arange(iu.size)] = -1.0  # i must differ from j, k
+    flat = np.argsort(-viol, axis=None, kind="stable")[:limit]
+    i, p = np.unravel_index(flat, viol.shape)
+    keep = viol[i, p] > 1e-6
+    i, p = i[keep], p[keep]
+    j, k = iu[p], ju[p]
+    m = i.size
+    r = np.arange(m)
+    return sp.csr_matrix((np.r_[np.ones(2 * m), -np.ones(2 * m)],
+                          (np.r_[r, r, r, r], np.r_[n + pid[i, j], n + pid[i, k], n + pid[j, k], i])),
+                         shape=(m, v.size))
+
+
+def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
+                  deadline: float | None = None) -> Bound:
+    """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
+    of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
+    default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
+    certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+    if inst.infeasibility:
+        return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
+    if inst.n_beams == 1:
+        return _enumerated(inst)
+    n = len(inst.beam_nodes)
+    if n > MAX_BEAMS:
+        return Bound(-math.inf, "pair-lp", {"skipped": f"{n} beams > {MAX_BEAMS}"})
+    import highspy
+
+    c, A, lo, hi = _rows(inst)
+    base_rows = A.shape[0]
+    h = _highs(c, A, lo, hi)
+    best, magnitude, lp_obj, rounds, profile = -math.inf, 0.0, math.nan, 0, []
+    while True:
+        h.run()
+        if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:
+            return Bound(math.inf, "infeasible", {"reason": "pair LP infeasible"})
+        sol = h.getSolution()
+        if not sol.dual_valid:
+            break
+        lp_obj = float(h.getInfo().objective_function_value)
+        value, magnitude = dual_value(c, A, lo, hi, np.asarray(sol.row_dual))
+        best = max(best, value)
+        profile.append(round(best, 6))
+        if rounds >= triangle_rounds or (deadline is not None and time.perf_counter() >= deadline):
+            break
+        cuts = _triangle_cuts(inst, np.asarray(sol.col_value), cuts_per_round)
+        if cuts.shape[0] == 0:
+            break
+        rounds += 1
+        csr = cuts.tocsr()
+        h.addRows(csr.shape[0], np.full(csr.shape[0], -highspy.kHighsInf), np.zeros(csr.shape[0]),
+                  csr.nnz, csr.indptr[:-1], csr.indices, csr.data)
+        A = sp.vstack([A, csr]).tocsr()
+        lo, hi = np.r_[lo, np.full(csr.shape[0], -np.inf)], np.r_[hi, np.zeros(csr.shape[0])]
+    if not math.isfinite(best):
+        return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())})
+    detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
+    if triangle_rounds:
+        detail["profile"] = profile
+    return Bound(_floor(best, magnitude), "pair-lp" if not rounds else "pair-lp+triangles", detail)
+
+
+def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
+    """The best certified bound a table reports for an instance without running an exact
+    solver: the pair LP or the solver-free bounds of :mod:`ckboo.bounds`, whichever is higher.
+
+    A few seconds per 100-node instance, so the value is cached on disk, keyed by the instance's
+    content, this code and the LP solver's version (``cache_dir=None``: no cache)."""
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{_cache_key(inst)}.json"
+        try:
+            d = json.loads(path.read_text())
+            return Bound(float(d["value"]), str(d["method"]), dict(d.get("detail", {})))
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # absent or unreadable: recompute (the write below is atomic)
+    a, b = instance_bound(inst), pair_lp_bound(inst)
+    best = b if b.value > a.value else a
+    if path is not None:
+        write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,
+                                            "detail": best.detail}))
+    return best
+
+
+def _cache_key(inst: Instance) -> str:
+    h = hashlib.sha256(inst.content_hash.encode())
+    for module in ("bounds.py", "lp_bounds.py"):
+        h.update((Path(__file__).parent / module).read_bytes())
+    h.update(scipy.__version__.encode())
+    return h.hexdigest()

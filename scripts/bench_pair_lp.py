@@ -1,0 +1,126 @@
+"""The pair LP bound against the other certified bounds: proven gaps on the patients and the first
+validation instances, and the anytime profile of its triangle-cut loop.
+
+Targets (issue 14): proven gap <= 5 % on each patient within 600 s on 2 cores; mean proven
+gap <= 8 % on 10 validation instances at 600 s; the default (seconds) <= 12 % on the patients.
+
+    python scripts/bench_pair_lp.py                       # results/bench/pair_lp.csv
+    python scripts/bench_pair_lp.py --validation 3 --validation-triangle-rounds 40
+
+Per instance: the best known objective (instances/validation/best_known.csv, the patients'
+best row of results/table1.csv), the solver-free bound (QCR), CP-SAT's bound after 600 s where
+results/bench/exact600 or results/bench/bounds_summary.csv has it, the plain pair LP (what every
+table reports) and the LP after rounds of triangle cuts (the 600 s procedure), with times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import pandas as pd
+from tqdm import tqdm
+
+from ckboo.atomic import write_text_atomic
+from ckboo.bounds import instance_bound
+from ckboo.instance import load_instance
+from ckboo.lp_bounds import pair_lp_bound
+from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
+
+OUT = RESULTS_DIR / "bench" / "pair_lp.csv"
+PROFILE = RESULTS_DIR / "bench" / "pair_lp_profile.csv"
+TIME_LIMIT_S = 600.0
+
+
+def references() -> tuple[dict[str, float], dict[str, float]]:
+    """(best known objective, CP-SAT 600 s bound) per instance name."""
+    best, cpsat = {}, {}
+    bk = pd.read_csv(INSTANCES_DIR / "validation" / "best_known.csv")
+    best.update(zip(bk.instance, bk.objective, strict=True))
+    t1 = pd.read_csv(RESULTS_DIR / "table1.csv", keep_default_na=False, na_values=[""])
+    t1 = t1[(t1.method != "clinical") & t1.objective.notna()]
+    for name, g in t1.groupby("instance"):
+        best.setdefault(name, float(g.objective.min()))
+    summary = RESULTS_DIR / "bench" / "bounds_summary.csv"
+    if summary.exists():
+        s = pd.read_csv(summary)
+        cpsat.update(zip(s.instance, s.bound, strict=True))
+    exact = RESULTS_DIR / "bench" / "exact600" / "table1.csv"
+    if exact.exists():
+        e = pd.read_csv(exact, keep_default_na=False, na_values=[""])
+        e = e[e.method == "cpsat-600s"]
+        for r in e.itertuples():
+            b = json.loads(r.extras or "{}").get("bound")
+            if b is not None:
+                cpsat[r.instance] = float(b)
+    return best, cpsat
+
+
+def markdown(df: pd.DataFrame) -> str:
+    """The README's table: proven gap of each bound against the best known objective."""
+    def pct(v: float) -> str:
+        return "" if pd.isna(v) else f"{100 * v:.1f} %"
+
+    lines = ["| instance | best known | QCR | CP-SAT 600 s | pair LP (s) | + triangle cuts (s) |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for r in df.itertuples():
+        tri = (f"{pct(r.gap_triangles)} ({r.triangles_s:.0f})"
+               if "gap_triangles" in df.columns and pd.notna(r.gap_triangles) else "")
+        lines.append(f"| {r.instance} | {r.best_known:.4f} | {pct(r.gap_qcr)} | {pct(r.gap_cpsat_600s)} "
+                     f"| {pct(r.gap_pair_lp)} ({r.pair_lp_s:.1f}) | {tri} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--validation", type=int, default=10, help="first K validation instances")
+    ap.add_argument("--triangle-rounds", type=int, default=40, help="on the patients")
+    ap.add_argument("--validation-triangle-rounds", type=int, default=0)
+    a = ap.parse_args(argv)
+    best, cpsat = references()
+    items = [(f"patient{k}", INSTANCES_DIR / "patients" / f"patient{k}.json", a.triangle_rounds)
+             for k in (1, 2, 3)]
+    items += [(f"val-{k:03d}", INSTANCES_DIR / "validation" / f"val-{k:03d}.json",
+               a.validation_triangle_rounds) for k in range(a.validation)]
+    rows, profile = [], []
+    for name, path, rounds in tqdm(items, desc="pair LP bounds", unit="instance"):
+        inst = load_instance(path)
+        ref = best[name]
+        t0 = time.perf_counter()
+        q = instance_bound(inst)
+        tq = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        lp = pair_lp_bound(inst)
+        tl = time.perf_counter() - t0
+        row = {"instance": name, "best_known": ref, "qcr": q.value, "qcr_s": tq,
+               "cpsat_600s": cpsat.get(name, float("nan")), "pair_lp": lp.value, "pair_lp_s": tl}
+        if rounds:
+            t0 = time.perf_counter()
+            tri = pair_lp_bound(inst, triangle_rounds=rounds, deadline=t0 + TIME_LIMIT_S)
+            row.update(triangles=tri.value, triangles_s=time.perf_counter() - t0,
+                       triangle_rounds=tri.detail.get("triangle_rounds"), cuts=tri.detail.get("cuts"))
+            for k, v in enumerate(tri.detail.get("profile", [])):
+                profile.append({"instance": name, "round": k, "bound": v,
+                                "gap": (ref - v) / ref})
+        for col in ("qcr", "cpsat_600s", "pair_lp", "triangles"):
+            if col in row:
+                row[f"gap_{col}"] = (ref - row[col]) / ref
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
+    if profile:
+        write_text_atomic(PROFILE, pd.DataFrame(profile).to_csv(index=False, float_format="%.6g"))
+    write_text_atomic(OUT.with_suffix(".md"), markdown(df))
+    pd.set_option("display.width", 200)
+    print(df.to_string(index=False))
+    v = df[df.instance.str.startswith("val")]
+    if len(v):
+        print(f"validation: mean proven gap, pair LP {100 * v.gap_pair_lp.mean():.2f} % "
+              f"(QCR {100 * v.gap_qcr.mean():.2f} %)")
+    print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,114 @@
+"""The pair LP bound: never above the optimum (brute force with forbidden edges, open and closed
+paths, several K), valid for any multipliers (weak duality), cached by content."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ckboo.bounds import instance_bound
+from ckboo.instance import load_instance
+from ckboo.lp_bounds import _highs, _rows, dual_value, pair_lp_bound, reporting_bound
+from ckboo.paths import INSTANCES_DIR
+from tests.ckboo.test_bounds import CASES, _small, brute_force_optimum
+
+
+@pytest.mark.parametrize("seed,nb,N,K,rh,nf", CASES)
+def test_pair_lp_never_exceeds_the_brute_force_optimum(seed, nb, N, K, rh, nf):
+    inst = _small(seed, nb, N, K, rh, nf)
+    opt = brute_force_optimum(inst)
+    b = pair_lp_bound(inst)
+    if math.isinf(opt):
+        assert b.value == math.inf or b.value <= opt
+    else:
+        assert math.isfinite(b.value) and b.value <= opt + 1e-12, (b, opt)
+
+
+def test_pair_lp_is_tight_where_the_others_are_not():
+    """It sees which pairs are chosen together: on these small cases it closes most of the
+    distance between the solver-free bound and the optimum."""
+    closed = []
+    for c in CASES:
+        inst = _small(*c)
+        opt = brute_force_optimum(inst)
+        if not math.isfinite(opt) or c[2] < 3:
+            continue
+        lp, old = pair_lp_bound(inst).value, instance_bound(inst).value
+        assert lp >= old - 1e-6 or lp >= opt - 1e-6 * abs(opt), c  # never much weaker
+        if opt - old > 1e-9:
+            closed.append((lp - old) / (opt - old))
+    assert np.median(closed) > 0.5
+
+
+def test_certificate_holds_for_any_multipliers():
+    """Weak duality: the recomputed dual value is below the LP optimum for the solver's
+    multipliers and for perturbed or random ones (the bound never trusts the LP solver)."""
+    inst = load_instance(INSTANCES_DIR / "validation" / "val-004.json")
+    c, A, lo, hi = _rows(inst)
+    h = _highs(c, A, lo, hi)
+    h.run()
+    opt = h.getInfo().objective_function_value
+    lam = np.asarray(h.getSolution().row_dual)
+    v, _ = dual_value(c, A, lo, hi, lam)
+    assert v == pytest.approx(opt, rel=1e-7) and v <= opt + 1e-9
+    rng = np.random.default_rng(0)
+    for scale in (1e-3, 1e-1, 1.0):  # entries of the wrong sign are clipped
+        assert dual_value(c, A, lo, hi, lam + scale * rng.standard_normal(lam.size))[0] <= opt + 1e-9
+    assert dual_value(c, A, lo, hi, -lam)[0] <= opt + 1e-9
+
+
+@pytest.mark.parametrize("seed,nb,N,K,rh,nf", CASES[::5])
+def test_triangle_cuts_stay_below_the_optimum_and_only_raise_the_bound(seed, nb, N, K, rh, nf):
+    inst = _small(seed, nb, N, K, rh, nf)
+    opt = brute_force_optimum(inst)
+    values = [pair_lp_bound(inst, triangle_rounds=r).value for r in (0, 1, 5)]
+    assert values == sorted(values)
+    assert values[-1] <= opt + 1e-12 or math.isinf(opt) and values[-1] == math.inf
+
+
+def test_pair_lp_beats_qcr_on_the_patients_and_stays_below_the_best_known():
+    inst = load_instance(INSTANCES_DIR / "patients" / "patient1.json")
+    lp, q = pair_lp_bound(inst), instance_bound(inst)
+    assert lp.method == "pair-lp" and lp.value > q.value + 0.3
+    import pandas as pd
+
+    best = pd.read_csv(INSTANCES_DIR / "validation" / "best_known.csv")
+    for r in best.head(2).itertuples():
+        v = pair_lp_bound(load_instance(INSTANCES_DIR / "validation" / f"{r.instance}.json")).value
+        assert v <= r.objective and v >= 0.95 * r.objective
+
+
+@pytest.mark.slow
+def test_pair_lp_below_every_best_known_on_ten_validation_instances():
+    import pandas as pd
+
+    best = pd.read_csv(INSTANCES_DIR / "validation" / "best_known.csv")
+    for r in best.head(10).itertuples():
+        v = pair_lp_bound(load_instance(INSTANCES_DIR / "validation" / f"{r.instance}.json")).value
+        assert v <= r.objective
+
+
+def test_reporting_bound_is_cached_by_content_and_recovers_from_a_bad_file(tmp_path):
+    inst = _small(3, 9, 4, 0.002, False, 6)
+    first = reporting_bound(inst, cache_dir=tmp_path)
+    files = list(tmp_path.glob("*.json"))
+    assert len(files) == 1
+    assert reporting_bound(inst, cache_dir=tmp_path) == first
+    assert first.value == max(pair_lp_bound(inst).value, instance_bound(inst).value)
+    files[0].write_text("{not json")
+    assert reporting_bound(inst, cache_dir=tmp_path) == first  # recomputed, file rewritten
+    other = inst.with_changes(spread_K=0.01)
+    reporting_bound(other, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.json"))) == 2  # another instance, another key
+
+
+def test_too_many_beams_is_skipped_not_slow():
+    from ckboo.generator import GeneratorConfig, random_instance
+    from ckboo.lp_bounds import MAX_BEAMS
+
+    inst = random_instance(0, GeneratorConfig(n_beam_nodes=MAX_BEAMS + 1, n_beams=10))
+    b = pair_lp_bound(inst)
+    assert b.value == -math.inf and "skipped" in b.detail
+    assert reporting_bound(inst, cache_dir=None).value == instance_bound(inst).value
