@@ -306,3 +306,87 @@ def _cache_key(inst: Instance) -> str:
         h.update((Path(__file__).parent / module).read_bytes())
     h.update(scipy.__version__.encode())
     return h.hexdigest()
+
+
+def _svec_index(d: int) -> np.ndarray:
+    """Position of entry (i, j), i <= j, of a d x d matrix in Clarabel's PSD-triangle vector
+    (upper triangle, column by column)."""
+    idx = np.zeros((d, d), dtype=np.int64)
+    k = 0
+    for j in range(d):
+        for i in range(j + 1):
+            idx[i, j] = idx[j, i] = k
+            k += 1
+    return idx
+
+
+def _project_psd_svec(z: np.ndarray, d: int, idx: np.ndarray) -> np.ndarray:
+    """Clip the negative eigenvalues of the matrix behind a PSD-triangle vector (off-diagonal
+    entries carry sqrt 2), so that the multiplier lies in the PSD cone exactly."""
+    iu, ju = np.triu_indices(d)
+    scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))
+    Z = np.zeros((d, d))
+    Z[iu, ju] = z[idx[iu, ju]] * scale
+    Z = Z + np.triu(Z, 1).T
+    w, V = np.linalg.eigh(Z)
+    Zp = (V * np.maximum(w, 0.0)) @ V.T
+    out = np.empty_like(z)
+    out[idx[iu, ju]] = Zp[iu, ju] / scale
+    return out
+
+
+def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
+    """The pair LP plus the Shor semidefinite constraint [1 y'; y Y] PSD (diag Y = y), solved by
+    Clarabel and certified like the LP: the conic multipliers are moved into their dual cones
+    (nonnegative parts clipped, the PSD part's negative eigenvalues clipped) and the Lagrangian
+    is minimized over the 0..1 box, so the value is a bound whatever the solver's accuracy. A
+    timing-study bound (minutes on a 100-node instance: the PSD block of the KKT system is
+    dense), not used by the tables."""
+    import clarabel
+
+    if inst.infeasibility:
+        return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
+    if inst.n_beams == 1:
+        return _enumerated(inst)
+    n = len(inst.beam_nodes)
+    c, A, lo, hi = _rows(inst)
+    nv = c.size
+    eq = lo == hi
+    d = n + 1
+    idx = _svec_index(d)
+    iu, ju = np.triu_indices(n, 1)
+    # s = b - G v must be the svec of [1 y'; y Y]: the constant at (0, 0), y on the border and
+    # the diagonal, Y_ij (variable n + pair) off the diagonal, off-diagonals times sqrt 2
+    r2 = math.sqrt(2.0)
+    beams = np.arange(n)
+    prow = np.r_[idx[0, beams + 1], idx[beams + 1, beams + 1], idx[iu + 1, ju + 1]]
+    pcol = np.r_[beams, beams, n + np.arange(iu.size)]
+    pval = np.r_[np.full(n, -r2), np.full(n, -1.0), np.full(iu.size, -r2)]
+    npsd = d * (d + 1) // 2
+    G_psd = sp.csr_matrix((pval, (prow, pcol)), shape=(npsd, nv))
+    b_psd = np.zeros(npsd)
+    b_psd[idx[0, 0]] = 1.0
+    eye = sp.identity(nv, format="csr")
+    G = sp.vstack([A[eq], A[~eq], eye, -eye, G_psd]).tocsc()
+    b = np.r_[hi[eq], hi[~eq], np.ones(nv), np.zeros(nv), b_psd]
+    n_zero, n_nonneg = int(eq.sum()), int((~eq).sum()) + 2 * nv
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = max_iter
+    settings.max_threads = 1
+    solver = clarabel.DefaultSolver(sp.csc_matrix((nv, nv)), c, G, b,
+                                    [clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg),
+                                     clarabel.PSDTriangleConeT(d)], settings)
+    sol = solver.solve()
+    z = np.asarray(sol.z, dtype=float)
+    if not np.all(np.isfinite(z)):
+        return Bound(-math.inf, "pair-sdp", {"status": str(sol.status)})
+    z[n_zero:n_zero + n_nonneg] = np.maximum(z[n_zero:n_zero + n_nonneg], 0.0)
+    z[n_zero + n_nonneg:] = _project_psd_svec(z[n_zero + n_nonneg:], d, idx)
+    # q'v >= (q + G'z)'v - b'z for feasible v (z in the dual cone); minimized over the box
+    red = c + G.T @ z
+    value = -float(b @ z) + float(np.minimum(red, 0.0).sum())
+    magnitude = float(np.abs(z).sum() + np.abs(c).sum())
+    return Bound(_floor(value, magnitude), "pair-sdp",
+                 {"status": str(sol.status), "solver_objective": float(sol.obj_val),
+                  "iterations": int(sol.iterations)})

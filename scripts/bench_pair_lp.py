@@ -1,5 +1,5 @@
 """The pair LP bound against the other certified bounds: proven gaps on the patients and the first
-validation instances, and the anytime profile of its triangle-cut loop.
+validation instances, the anytime profile of its triangle-cut loop, and the Shor SDP on top.
 
 Targets (issue 14): proven gap <= 5 % on each patient within 600 s on 2 cores; mean proven
 gap <= 8 % on 10 validation instances at 600 s; the default (seconds) <= 12 % on the patients.
@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ckboo.atomic import write_text_atomic
 from ckboo.bounds import instance_bound
 from ckboo.instance import load_instance
-from ckboo.lp_bounds import pair_lp_bound
+from ckboo.lp_bounds import pair_lp_bound, sdp_bound
 from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
 
 OUT = RESULTS_DIR / "bench" / "pair_lp.csv"
@@ -62,13 +62,15 @@ def markdown(df: pd.DataFrame) -> str:
     def pct(v: float) -> str:
         return "" if pd.isna(v) else f"{100 * v:.1f} %"
 
-    lines = ["| instance | best known | QCR | CP-SAT 600 s | pair LP (s) | + triangle cuts (s) |",
-             "|---|---:|---:|---:|---:|---:|"]
+    lines = ["| instance | best known | QCR | CP-SAT 600 s | pair LP (s) | + triangle cuts (s) "
+             "| + Shor SDP (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
     for r in df.itertuples():
         tri = (f"{pct(r.gap_triangles)} ({r.triangles_s:.0f})"
                if "gap_triangles" in df.columns and pd.notna(r.gap_triangles) else "")
+        sdp = (f"{pct(r.gap_sdp)} ({r.sdp_s:.0f})"
+               if "gap_sdp" in df.columns and pd.notna(r.gap_sdp) else "")
         lines.append(f"| {r.instance} | {r.best_known:.4f} | {pct(r.gap_qcr)} | {pct(r.gap_cpsat_600s)} "
-                     f"| {pct(r.gap_pair_lp)} ({r.pair_lp_s:.1f}) | {tri} |")
+                     f"| {pct(r.gap_pair_lp)} ({r.pair_lp_s:.1f}) | {tri} | {sdp} |")
     return "\n".join(lines) + "\n"
 
 
@@ -77,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--validation", type=int, default=10, help="first K validation instances")
     ap.add_argument("--triangle-rounds", type=int, default=40, help="on the patients")
     ap.add_argument("--validation-triangle-rounds", type=int, default=0)
+    ap.add_argument("--sdp", default="patient1,patient2,patient3",
+                    help="instances that also get the Shor SDP bound (minutes each); '' for none")
     a = ap.parse_args(argv)
     best, cpsat = references()
     items = [(f"patient{k}", INSTANCES_DIR / "patients" / f"patient{k}.json", a.triangle_rounds)
@@ -103,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in enumerate(tri.detail.get("profile", [])):
                 profile.append({"instance": name, "round": k, "bound": v,
                                 "gap": (ref - v) / ref})
-        for col in ("qcr", "cpsat_600s", "pair_lp", "triangles"):
+        if name in a.sdp.split(","):
+            t0 = time.perf_counter()
+            sdp = sdp_bound(inst)
+            row.update(sdp=sdp.value, sdp_s=time.perf_counter() - t0, sdp_status=sdp.detail.get("status"))
+        for col in ("qcr", "cpsat_600s", "pair_lp", "triangles", "sdp"):
             if col in row:
                 row[f"gap_{col}"] = (ref - row[col]) / ref
         rows.append(row)

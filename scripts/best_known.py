@@ -8,8 +8,9 @@ Runs ``ils`` with a long stall (1,000 kicks without improvement, a work budget: 
 numbers on any machine) through the one runner, and keeps per instance the best of it and of
 every CP-SAT row with a sequence in ``results/bench/exact600/table1.csv`` (the 600 s exact
 benchmark, ``sweeps/exact600.toml``). Writes ``instances/<set>/best_known.csv`` (instance,
-objective, method, sequence, bound) atomically; every objective recomputes from its sequence
-with the shared evaluator, and ``bound`` is the best proven lower bound known (CP-SAT's).
+objective, method, sequence, bound, bound_method) atomically; every objective recomputes from its
+sequence with the shared evaluator, and ``bound`` is the best certified lower bound known: CP-SAT's
+or the one every table reports (:func:`ckboo.lp_bounds.reporting_bound`), as ``bound_method`` says.
 """
 
 from __future__ import annotations
@@ -18,12 +19,14 @@ import argparse
 import math
 
 import pandas as pd
+from tqdm import tqdm
 
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
 from ckboo.fingerprint import reevaluates
 from ckboo.harness import SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
+from ckboo.lp_bounds import reporting_bound
 from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
 from ckboo.stop import Stop
 
@@ -82,6 +85,13 @@ def best_known(which: str, stall: int, workers: int) -> None:
                 df.loc[name, ["objective", "method", "sequence"]] = [
                     float(r["objective"]), f"{r['method']} ({EXACT_TABLE.relative_to(REPO_ROOT)})",
                     r["sequence"]]
+    # the certified bound every table reports (pair LP or QCR, cached) where it beats CP-SAT's
+    df["bound_method"] = ["cpsat" if not math.isnan(b) else "" for b in df["bound"]]
+    by_name = {it.instance.name: it.instance for it in items}
+    for name in tqdm(df.index, desc="bounds", unit="instance"):
+        b = reporting_bound(by_name[name])
+        if math.isfinite(b.value) and (math.isnan(df.loc[name, "bound"]) or b.value > df.loc[name, "bound"]):
+            df.loc[name, ["bound", "bound_method"]] = [b.value, b.method]
     out = folder / "best_known.csv"
     write_text_atomic(out, df.reset_index().to_csv(index=False, float_format="%.17g"))
     print(f"mean best known objective {df['objective'].mean():.4f} over {len(df)} instances -> {out}")

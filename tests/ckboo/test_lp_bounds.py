@@ -10,7 +10,16 @@ import pytest
 
 from ckboo.bounds import instance_bound
 from ckboo.instance import load_instance
-from ckboo.lp_bounds import _highs, _rows, dual_value, pair_lp_bound, reporting_bound
+from ckboo.lp_bounds import (
+    _highs,
+    _project_psd_svec,
+    _rows,
+    _svec_index,
+    dual_value,
+    pair_lp_bound,
+    reporting_bound,
+    sdp_bound,
+)
 from ckboo.paths import INSTANCES_DIR
 from tests.ckboo.test_bounds import CASES, _small, brute_force_optimum
 
@@ -112,3 +121,32 @@ def test_too_many_beams_is_skipped_not_slow():
     b = pair_lp_bound(inst)
     assert b.value == -math.inf and "skipped" in b.detail
     assert reporting_bound(inst, cache_dir=None).value == instance_bound(inst).value
+
+
+@pytest.mark.parametrize("seed,nb,N,K,rh,nf", CASES[1::6])
+def test_sdp_bound_stays_below_the_optimum_and_not_below_the_lp(seed, nb, N, K, rh, nf):
+    inst = _small(seed, nb, N, K, rh, nf)
+    opt = brute_force_optimum(inst)
+    s, lp = sdp_bound(inst), pair_lp_bound(inst)
+    if math.isinf(opt):
+        assert s.value == math.inf or s.value <= opt
+        return
+    assert s.value <= opt + 1e-12
+    assert s.value >= lp.value - 1e-3 * max(1.0, abs(lp.value))  # one more constraint
+
+
+def test_psd_projection_lands_in_the_cone():
+    d = 6
+    idx = _svec_index(d)
+    rng = np.random.default_rng(1)
+    M = rng.standard_normal((d, d))
+    M = M + M.T
+    iu, ju = np.triu_indices(d)
+    z = np.empty(d * (d + 1) // 2)
+    z[idx[iu, ju]] = np.where(iu == ju, 1.0, np.sqrt(2.0)) * M[iu, ju]
+    p = _project_psd_svec(z, d, idx)
+    P = np.zeros((d, d))
+    P[iu, ju] = p[idx[iu, ju]] / np.where(iu == ju, 1.0, np.sqrt(2.0))
+    P = P + np.triu(P, 1).T
+    assert np.linalg.eigvalsh(P).min() >= -1e-12
+    assert np.linalg.eigvalsh(M).min() < 0  # the input was not PSD
