@@ -248,6 +248,7 @@ def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int 
     base_rows = A.shape[0]
     h = _highs(c, A, lo, hi)
     best, magnitude, lp_obj, rounds, profile = -math.inf, 0.0, math.nan, 0, []
+    t0 = time.perf_counter()
     while True:
         h.run()
         if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:
@@ -258,7 +259,7 @@ def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int 
         lp_obj = float(h.getInfo().objective_function_value)
         value, magnitude = dual_value(c, A, lo, hi, np.asarray(sol.row_dual))
         best = max(best, value)
-        profile.append(round(best, 6))
+        profile.append((round(time.perf_counter() - t0, 3), round(best, 6)))
         if rounds >= triangle_rounds or (deadline is not None and time.perf_counter() >= deadline):
             break
         cuts = _triangle_cuts(inst, np.asarray(sol.col_value), cuts_per_round)
@@ -273,7 +274,7 @@ def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int 
     if not math.isfinite(best):
         return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())})
     detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
-    if triangle_rounds:
+    if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
         detail["profile"] = profile
     return Bound(_floor(best, magnitude), "pair-lp" if not rounds else "pair-lp+triangles", detail)
 

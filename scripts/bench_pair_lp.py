@@ -74,6 +74,36 @@ def markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot(df: pd.DataFrame, prof: pd.DataFrame) -> None:
+    """Bound against time per patient, the best known objective above it: the anytime picture
+    (``results/bench/pair_lp.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(prof["instance"].unique())
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.4), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        r = df[df.instance == name].iloc[0]
+        tri = prof[(prof.instance == name) & (prof.procedure == "pair LP + triangles")]
+        ax.step(tri.seconds, tri.bound, where="post", label="pair LP + triangle cuts")
+        sdp = prof[(prof.instance == name) & (prof.procedure == "pair LP + Shor SDP")]
+        ax.plot(sdp.seconds, sdp.bound, "s", label="pair LP + Shor SDP")
+        ax.axhline(r.best_known, color="k", lw=1, label="best known objective")
+        if pd.notna(r.cpsat_600s):
+            ax.axhline(r.cpsat_600s, color="grey", ls=":", label="CP-SAT bound, 600 s")
+        ax.axhline(r.qcr, color="grey", ls="--", lw=0.8, label="QCR bound")
+        ax.set_title(name)
+        ax.set_xlabel("seconds (one thread)")
+        ax.set_xlim(0, max(TIME_LIMIT_S / 2, float(prof.seconds.max()) * 1.05))
+    axes[0][0].set_ylabel("objective / certified bound")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(OUT.with_suffix(".png"), dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--validation", type=int, default=10, help="first K validation instances")
@@ -104,13 +134,15 @@ def main(argv: list[str] | None = None) -> int:
             tri = pair_lp_bound(inst, triangle_rounds=rounds, deadline=t0 + TIME_LIMIT_S)
             row.update(triangles=tri.value, triangles_s=time.perf_counter() - t0,
                        triangle_rounds=tri.detail.get("triangle_rounds"), cuts=tri.detail.get("cuts"))
-            for k, v in enumerate(tri.detail.get("profile", [])):
-                profile.append({"instance": name, "round": k, "bound": v,
-                                "gap": (ref - v) / ref})
+            for k, (sec, v) in enumerate(tri.detail.get("profile", [])):
+                profile.append({"instance": name, "procedure": "pair LP + triangles", "round": k,
+                                "seconds": sec, "bound": v, "gap": (ref - v) / ref})
         if name in a.sdp.split(","):
             t0 = time.perf_counter()
             sdp = sdp_bound(inst)
             row.update(sdp=sdp.value, sdp_s=time.perf_counter() - t0, sdp_status=sdp.detail.get("status"))
+            profile.append({"instance": name, "procedure": "pair LP + Shor SDP", "round": 0,
+                            "seconds": row["sdp_s"], "bound": sdp.value, "gap": (ref - sdp.value) / ref})
         for col in ("qcr", "cpsat_600s", "pair_lp", "triangles", "sdp"):
             if col in row:
                 row[f"gap_{col}"] = (ref - row[col]) / ref
@@ -118,7 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     df = pd.DataFrame(rows)
     write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
     if profile:
-        write_text_atomic(PROFILE, pd.DataFrame(profile).to_csv(index=False, float_format="%.6g"))
+        prof = pd.DataFrame(profile)
+        write_text_atomic(PROFILE, prof.to_csv(index=False, float_format="%.6g"))
+        plot(df, prof)
     write_text_atomic(OUT.with_suffix(".md"), markdown(df))
     pd.set_option("display.width", 200)
     print(df.to_string(index=False))
