@@ -19,21 +19,29 @@ Every sequence gives a feasible 0/1 point of the same cost, so the LP optimum is
 It is the first level of the Sherali-Adams (RLT) hierarchy on the cardinality constraint, with
 the fractional 2-matching (degree) relaxation of the route restricted to chosen pairs.
 
-The value reported is not the LP solver's objective but the Lagrangian dual value of the
-multipliers it returns, recomputed here: for any multipliers (the inequalities' clipped at the
-right sign) and the 0..1 box every variable lives in,
+The value reported is not the LP solver's objective but the Lagrangian dual value of the row
+multipliers it returns, recomputed here (:func:`dual_value`): for min c'v over lo <= A v <= hi
+and the 0..1 box every variable lives in, and any multipliers lam (clipped to the signs the rows
+allow),
 
-    L(eta, nu) = -eta' b_eq - nu' b_ub + sum_k min over v_k in [0, 1] of (c + A_eq' eta + A_ub' nu)_k v_k
+    c'v >= sum_k min(0, (c - A' lam)_k) + sum_r min(lam_r lo_r, lam_r hi_r)
 
-is below the LP optimum by weak duality. So the bound is valid however accurately the LP was
-solved; a poor solve only makes it weaker. It is rounded down to 1e-6.
+by weak duality. So the bound is valid however accurately the LP was solved; a poor solve only
+makes it weaker. It is rounded down to 1e-6.
+
+Two tightenings, for timing studies (the tables use the plain LP):
+
+- triangle cuts (``pair_lp_bound(inst, triangle_rounds=R)``): rounds of the most violated
+  Y_ij + Y_ik - Y_jk <= y_i, re-solved from the last basis;
+- the Shor semidefinite constraint [1 y'; y Y] PSD (:func:`sdp_bound`), certified the same way
+  once its multipliers are moved into their dual cones.
 
 Why a module of its own: :mod:`ckboo.bounds` is part of the solving code (CP-SAT uses it as
 a cut), so editing it re-keys every stored job. This bound is used where a table's proven gap is
 computed (the harness, the benchmarks); wiring it into CP-SAT is a change to a solver.
 
 Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
-HiGHS (dual simplex, one thread: deterministic) solves it in about 1 s. The LP grows with the
+HiGHS (dual simplex, one thread: deterministic) solves it in 2-5 s. The LP grows with the
 square of the node count: beyond ``MAX_BEAMS`` beams it is not built (the row keeps the
 solver-free bound), so that the bound stays a function of the instance, not of the machine.
 """
@@ -44,10 +52,10 @@ import hashlib
 import json
 import math
 import time
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
-import scipy
 import scipy.sparse as sp
 
 from ckboo.atomic import write_text_atomic
@@ -284,7 +292,7 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
     solver: the pair LP or the solver-free bounds of :mod:`ckboo.bounds`, whichever is higher.
 
     A few seconds per 100-node instance, so the value is cached on disk, keyed by the instance's
-    content, this code and the LP solver's version (``cache_dir=None``: no cache)."""
+    content, this code and HiGHS's version (``cache_dir=None``: no cache)."""
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{_cache_key(inst)}.json"
@@ -305,7 +313,7 @@ def _cache_key(inst: Instance) -> str:
     h = hashlib.sha256(inst.content_hash.encode())
     for module in ("bounds.py", "lp_bounds.py"):
         h.update((Path(__file__).parent / module).read_bytes())
-    h.update(scipy.__version__.encode())
+    h.update(version("highspy").encode())
     return h.hexdigest()
 
 
@@ -350,6 +358,8 @@ def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
     if inst.n_beams == 1:
         return _enumerated(inst)
     n = len(inst.beam_nodes)
+    if n > MAX_BEAMS:
+        return Bound(-math.inf, "pair-sdp", {"skipped": f"{n} beams > {MAX_BEAMS}"})
     c, A, lo, hi = _rows(inst)
     nv = c.size
     eq = lo == hi
