@@ -65,10 +65,10 @@ def best_known(which: str, stall: int, workers: int) -> None:
                      "method": f"ils ({stop.label()})", "sequence": " ".join(map(str, s.sequence)),
                      "bound": math.nan})
     df = pd.DataFrame(rows).set_index("instance")
+    by_name = {it.instance.name: it.instance for it in items}
     if EXACT_TABLE.is_file():
         ex = pd.read_csv(EXACT_TABLE, keep_default_na=False, na_values=[""])
         ex = ex[(ex["solver"] == "cpsat") & (ex["sequence"] != "") & ex["instance"].isin(df.index)]
-        by_name = {it.instance.name: it.instance for it in items}
         for _, r in ex.iterrows():
             name = r["instance"]
             # a row from another version of the file (the sets are regenerated when the dose
@@ -87,7 +87,6 @@ def best_known(which: str, stall: int, workers: int) -> None:
                     r["sequence"]]
     # the certified bound every table reports (pair LP or QCR, cached) where it beats CP-SAT's
     df["bound_method"] = ["cpsat" if not math.isnan(b) else "" for b in df["bound"]]
-    by_name = {it.instance.name: it.instance for it in items}
     for name in tqdm(df.index, desc="bounds", unit="instance"):
         b = reporting_bound(by_name[name])
         if math.isfinite(b.value) and (math.isnan(df.loc[name, "bound"]) or b.value > df.loc[name, "bound"]):
