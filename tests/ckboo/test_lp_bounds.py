@@ -150,3 +150,18 @@ def test_psd_projection_lands_in_the_cone():
     P = P + np.triu(P, 1).T
     assert np.linalg.eigvalsh(P).min() >= -1e-12
     assert np.linalg.eigvalsh(M).min() < 0  # the input was not PSD
+
+
+# small instances where triangle cuts do bind (found by search; most enumerable cases are tight
+# already): the cut loop and the SDP must stay below the brute-force optimum there too
+BINDING = [(2, 10, 4, 0.2), (8, 10, 4, 0.2), (6, 12, 4, 0.05), (10, 13, 4, 0.1), (12, 12, 4, 0.05)]
+
+
+@pytest.mark.parametrize("seed,nb,N,K", BINDING)
+def test_binding_triangle_cuts_raise_the_bound_and_stay_valid(seed, nb, N, K):
+    inst = _small(seed, nb, N, K, seed % 2 == 0, 4 * (seed % 3))
+    opt = brute_force_optimum(inst)
+    plain, cut = pair_lp_bound(inst), pair_lp_bound(inst, triangle_rounds=10)
+    assert cut.detail["cuts"] > 0 and cut.value > plain.value
+    assert cut.value <= opt + 1e-12
+    assert sdp_bound(inst).value <= opt + 1e-12
