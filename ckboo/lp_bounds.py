@@ -237,19 +237,28 @@ def _triangle_cuts(inst: Instance, v: np.ndarray, limit: int) -> sp.csr_matrix:
                          shape=(m, v.size))
 
 
-def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
-                  deadline: float | None = None) -> Bound:
-    """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
-    of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
-    default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
-    certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+def _without_a_model(inst: Instance, method: str) -> Bound | None:
+    """The answer where no model is built: an infeasible instance, N = 1 (enumerated), or more
+    than ``MAX_BEAMS`` beams (skipped, ``Bound(-inf)``); None where the model is to be solved."""
     if inst.infeasibility:
         return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
     if inst.n_beams == 1:
         return _enumerated(inst)
     n = len(inst.beam_nodes)
     if n > MAX_BEAMS:
-        return Bound(-math.inf, "pair-lp", {"skipped": f"{n} beams > {MAX_BEAMS}"})
+        return Bound(-math.inf, method, {"skipped": f"{n} beams > {MAX_BEAMS}"})
+    return None
+
+
+def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
+                  deadline: float | None = None) -> Bound:
+    """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
+    of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
+    default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
+    certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+    early = _without_a_model(inst, "pair-lp")
+    if early is not None:
+        return early
     import highspy
 
     c, A, lo, hi = _rows(inst)
@@ -353,13 +362,10 @@ def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
     dense), not used by the tables."""
     import clarabel
 
-    if inst.infeasibility:
-        return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
-    if inst.n_beams == 1:
-        return _enumerated(inst)
+    early = _without_a_model(inst, "pair-sdp")
+    if early is not None:
+        return early
     n = len(inst.beam_nodes)
-    if n > MAX_BEAMS:
-        return Bound(-math.inf, "pair-sdp", {"skipped": f"{n} beams > {MAX_BEAMS}"})
     c, A, lo, hi = _rows(inst)
     nv = c.size
     eq = lo == hi
