@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 # report, the runner or the planning layer does not invalidate stored solves.
 SOLVING_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
                 "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/feasibility.py",
-                "ckboo/bounds.py", "ckboo/rl", "solvers")
+                "ckboo/bounds.py", "ckboo/lp_bounds.py", "ckboo/rl", "solvers")
 
 
 @lru_cache(maxsize=1)

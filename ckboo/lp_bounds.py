@@ -29,16 +29,17 @@ allow),
 by weak duality. So the bound is valid however accurately the LP was solved; a poor solve only
 makes it weaker. It is rounded down to 1e-6.
 
-Two tightenings, for timing studies (the tables use the plain LP):
+Two tightenings:
 
 - triangle cuts (``pair_lp_bound(inst, triangle_rounds=R)``): rounds of the most violated
   Y_ij + Y_ik - Y_jk <= y_i, re-solved from the last basis;
 - the Shor semidefinite constraint [1 y'; y Y] PSD (:func:`sdp_bound`), certified the same way
   once its multipliers are moved into their dual cones.
 
-Why a module of its own: :mod:`ckboo.bounds` is part of the solving code (CP-SAT uses it as
-a cut), so editing it re-keys every stored job. This bound is used where a table's proven gap is
-computed (the harness, the benchmarks); wiring it into CP-SAT is a change to a solver.
+The exact solver (``solvers/cpsat.py``) uses them inside its search: the best value as the
+objective cut, and the certificate's reduced costs (:class:`Certificate`) to fix variables
+against its warm start (:func:`fixings`). The tables' bound for every other row is the plain LP
+(:func:`reporting_bound`).
 
 Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
 HiGHS (dual simplex, one thread: deterministic) solves it in 2-5 s. The LP grows with the
@@ -52,6 +53,7 @@ import hashlib
 import json
 import math
 import time
+from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
@@ -67,25 +69,58 @@ MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built
 CACHE_DIR = REPO_ROOT / ".cache" / "bounds"  # not in git: a bound is recomputed from the instance
 
 
-def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
-    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e], every variable in [0, 1]."""
-    B, home, N = inst.beam_nodes, inst.home, inst.n_beams
+@dataclass(frozen=True)
+class _Layout:
+    """Where each kind of variable sits in v = [y, Y, X, h, e], and which beams it joins
+    (indices into ``beams``, the instance's beam node ids)."""
+
+    beams: np.ndarray
+    iu: np.ndarray  # pair p = (iu[p], ju[p]) of Y
+    ju: np.ndarray
+    xi: np.ndarray  # edge q = (xi[q], xj[q]) of X
+    xj: np.ndarray
+    pair_of_x: np.ndarray
+    hb: np.ndarray  # beams with an allowed edge to home (h)
+    closed: bool
+    oy: int
+    oY: int
+    oX: int
+    oh: int
+    oe: int
+    nv: int
+
+
+def _layout(inst: Instance) -> _Layout:
+    B = inst.beam_nodes
     n = len(B)
     iu, ju = np.triu_indices(n, 1)
     npair = iu.size
     # X is undirected: an edge may be used in either allowed direction, at the cheaper one's cost
     ok = inst.allowed | inst.allowed.T
-    dist = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
-                      np.where(inst.allowed.T, inst.dist.T, np.inf))
     allowed = ok[np.ix_(B, B)][iu, ju]
     xi, xj = iu[allowed], ju[allowed]
     nx = xi.size
-    hb = np.flatnonzero(ok[home, B])  # beams with an allowed edge to home
+    hb = np.flatnonzero(ok[inst.home, B])
     nh = hb.size
-    closed = inst.return_home
+    closed = bool(inst.return_home)
     ne = 0 if closed else n
     oy, oY, oX, oh, oe = 0, n, n + npair, n + npair + nx, n + npair + nx + nh
-    nv = oe + ne
+    return _Layout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
+                   oy, oY, oX, oh, oe, oe + ne)
+
+
+def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
+    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e] (see :class:`_Layout`), every
+    variable in [0, 1]."""
+    lay = _layout(inst)
+    B, home, N = inst.beam_nodes, inst.home, inst.n_beams
+    n = len(B)
+    iu, ju, xi, xj, hb = lay.iu, lay.ju, lay.xi, lay.xj, lay.hb
+    npair, nx, nh = iu.size, xi.size, hb.size
+    dist = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
+                      np.where(inst.allowed.T, inst.dist.T, np.inf))
+    closed = lay.closed
+    oy, oY, oX, oh, oe, nv = lay.oy, lay.oY, lay.oX, lay.oh, lay.oe, lay.nv
 
     c = np.zeros(nv)
     c[oy:oY] = inst.beam_score[B]
@@ -117,7 +152,7 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
     b_ub = [np.zeros(2 * npair), np.ones(npair)]
     r += npair
     q = np.arange(nx)
-    pair_of_x = np.flatnonzero(allowed)
+    pair_of_x = lay.pair_of_x
     add(r + q, oX + q, 1.0)
     add(r + q, oY + pair_of_x, -1.0)  # X_ij - Y_ij <= 0
     r += nx
@@ -250,32 +285,138 @@ def _without_a_model(inst: Instance, method: str) -> Bound | None:
     return None
 
 
+@dataclass(frozen=True)
+class Certificate:
+    """The Lagrangian behind a certified bound: its rounded value and the reduced costs
+    c - A' lam of every variable of v (see :class:`_Layout`). For every sequence, with v its
+    0/1 point, objective >= value + sum_k |reduced_k| [v_k differs from the box minimizer
+    (0 where reduced_k > 0, 1 where < 0)]: the basis of :func:`fixings`."""
+
+    value: float
+    reduced: np.ndarray
+    layout: _Layout
+
+
+FIXING_FIELDS = ("beams_out", "beams_in", "pairs_out", "pairs_in", "edges_out", "ends_out")
+
+
+@dataclass(frozen=True)
+class Fixings:
+    """What every sequence of objective <= an incumbent's must satisfy (node ids; pairs and
+    edges as (smaller, larger)). ``edges_out`` holds beam-beam and home-beam edges, either
+    direction; ``ends_out`` the beams that cannot end an open path."""
+
+    beams_out: frozenset[int] = frozenset()
+    beams_in: frozenset[int] = frozenset()
+    pairs_out: frozenset[tuple[int, int]] = frozenset()
+    pairs_in: frozenset[tuple[int, int]] = frozenset()
+    edges_out: frozenset[tuple[int, int]] = frozenset()
+    ends_out: frozenset[int] = frozenset()
+
+    def union(self, other: Fixings) -> Fixings:
+        """Both sets of fixings at once (each is valid on its own, so together too)."""
+        return Fixings(*(getattr(self, k) | getattr(other, k) for k in FIXING_FIELDS))
+
+    def counts(self) -> dict[str, int]:
+        return {k: len(getattr(self, k)) for k in FIXING_FIELDS}
+
+    def admits(self, home: int, sequence: list[int], closed: bool) -> bool:
+        """Whether a sequence satisfies every fixing (an incumbent always should)."""
+        chosen = set(sequence)
+        if chosen & self.beams_out or not self.beams_in <= chosen:
+            return False
+        if any(i in chosen and j in chosen for i, j in self.pairs_out):
+            return False
+        if any(not (i in chosen and j in chosen) for i, j in self.pairs_in):
+            return False
+        path = [home, *sequence, *([home] if closed else [])]
+        edges = {(min(a, b), max(a, b)) for a, b in zip(path[:-1], path[1:], strict=True)}
+        if edges & self.edges_out:
+            return False
+        return closed or not sequence or sequence[-1] not in self.ends_out
+
+
+FIXING_TOLERANCE = 1e-6  # objective units: far above the float error of value and reduced costs
+
+
+def fixings(inst: Instance, cert: Certificate, incumbent: float) -> Fixings:
+    """Reduced-cost fixing: a variable whose reduced cost exceeds incumbent - value (plus a
+    tolerance) cannot leave its box minimizer in any sequence of objective <= incumbent. So an
+    exact search for a better sequence, or a proof that none exists, may drop (or force) it:
+    the incumbent itself always satisfies the fixings."""
+    lay, red = cert.layout, cert.reduced
+    slack = incumbent - cert.value + FIXING_TOLERANCE
+    if not (math.isfinite(slack) and slack > 0):
+        return Fixings()
+    B, home = lay.beams, inst.home
+    n = B.size
+
+    def node_pairs(i: np.ndarray, j: np.ndarray) -> frozenset[tuple[int, int]]:
+        a, b = B[i], B[j]
+        return frozenset(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist(), strict=True))
+
+    ry = red[lay.oy:lay.oY]
+    rY = red[lay.oY:lay.oX]
+    rX = red[lay.oX:lay.oh]
+    rh = red[lay.oh:lay.oe]
+    edges = set(node_pairs(lay.xi[rX > slack], lay.xj[rX > slack]))
+    edges |= {(min(home, int(b)), max(home, int(b))) for b in B[lay.hb[rh > slack]]}
+    ends: frozenset[int] = frozenset()
+    if not lay.closed:
+        ends = frozenset(B[red[lay.oe:lay.oe + n] > slack].tolist())
+    return Fixings(beams_out=frozenset(B[ry > slack].tolist()),
+                   beams_in=frozenset(B[-ry > slack].tolist()),
+                   pairs_out=node_pairs(lay.iu[rY > slack], lay.ju[rY > slack]),
+                   pairs_in=node_pairs(lay.iu[-rY > slack], lay.ju[-rY > slack]),
+                   edges_out=frozenset(edges), ends_out=ends)
+
+
+def _certified(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
+               ) -> tuple[float, float, np.ndarray]:
+    """(value, magnitude, reduced costs) of :func:`dual_value` for row multipliers ``lam``."""
+    lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
+    lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
+    value, magnitude = dual_value(c, A, lo, hi, lam)
+    return value, magnitude, c - A.T @ lam
+
+
 def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
                   deadline: float | None = None) -> Bound:
     """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
     of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
     default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
     certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline)[0]
+
+
+def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
+                        deadline: float | None = None) -> tuple[Bound, Certificate | None]:
+    """:func:`pair_lp_bound` and the certificate of its best value (None where no model is
+    built or no solve finished). With a ``deadline``, HiGHS is also told the time left."""
     early = _without_a_model(inst, "pair-lp")
     if early is not None:
-        return early
+        return early, None
     import highspy
 
     c, A, lo, hi = _rows(inst)
     base_rows = A.shape[0]
     h = _highs(c, A, lo, hi)
     best, magnitude, lp_obj, rounds, profile = -math.inf, 0.0, math.nan, 0, []
+    reduced = None
     t0 = time.perf_counter()
     while True:
+        if deadline is not None:
+            h.setOptionValue("time_limit", max(0.01, deadline - time.perf_counter()))
         h.run()
         if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:
-            return Bound(math.inf, "infeasible", {"reason": "pair LP infeasible"})
+            return Bound(math.inf, "infeasible", {"reason": "pair LP infeasible"}), None
         sol = h.getSolution()
         if not sol.dual_valid:
             break
         lp_obj = float(h.getInfo().objective_function_value)
-        value, magnitude = dual_value(c, A, lo, hi, np.asarray(sol.row_dual))
-        best = max(best, value)
+        value, mag, red = _certified(c, A, lo, hi, np.asarray(sol.row_dual))
+        if value > best:
+            best, magnitude, reduced = value, mag, red
         profile.append((round(time.perf_counter() - t0, 3), round(best, 6)))
         if rounds >= triangle_rounds or (deadline is not None and time.perf_counter() >= deadline):
             break
@@ -289,11 +430,13 @@ def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int 
         A = sp.vstack([A, csr]).tocsr()
         lo, hi = np.r_[lo, np.full(csr.shape[0], -np.inf)], np.r_[hi, np.zeros(csr.shape[0])]
     if not math.isfinite(best):
-        return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())})
+        return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())}), None
     detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
     if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
         detail["profile"] = profile
-    return Bound(_floor(best, magnitude), "pair-lp" if not rounds else "pair-lp+triangles", detail)
+    value = _floor(best, magnitude)
+    bound = Bound(value, "pair-lp" if not rounds else "pair-lp+triangles", detail)
+    return bound, Certificate(value, reduced, _layout(inst))
 
 
 def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
@@ -357,14 +500,21 @@ def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
     """The pair LP plus the Shor semidefinite constraint [1 y'; y Y] PSD (diag Y = y), solved by
     Clarabel and certified like the LP: the conic multipliers are moved into their dual cones
     (nonnegative parts clipped, the PSD part's negative eigenvalues clipped) and the Lagrangian
-    is minimized over the 0..1 box, so the value is a bound whatever the solver's accuracy. A
-    timing-study bound (minutes on a 100-node instance: the PSD block of the KKT system is
-    dense), not used by the tables."""
+    is minimized over the 0..1 box, so the value is a bound whatever the solver's accuracy.
+    Minutes on a 100-node instance (the PSD block of the KKT system is dense): the exact
+    solver runs it only under long wall limits; the tables' bound is the plain LP."""
+    return sdp_certificate(inst, max_iter)[0]
+
+
+def sdp_certificate(inst: Instance, max_iter: int = 200, time_limit_s: float | None = None
+                    ) -> tuple[Bound, Certificate | None]:
+    """:func:`sdp_bound` and its certificate; ``time_limit_s`` stops Clarabel early (its
+    multipliers at that point still certify a, weaker, bound)."""
     import clarabel
 
     early = _without_a_model(inst, "pair-sdp")
     if early is not None:
-        return early
+        return early, None
     n = len(inst.beam_nodes)
     c, A, lo, hi = _rows(inst)
     nv = c.size
@@ -386,24 +536,31 @@ def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
     eye = sp.identity(nv, format="csr")
     G = sp.vstack([A[eq], A[~eq], eye, -eye, G_psd]).tocsc()
     b = np.r_[hi[eq], hi[~eq], np.ones(nv), np.zeros(nv), b_psd]
-    n_zero, n_nonneg = int(eq.sum()), int((~eq).sum()) + 2 * nv
+    n_zero, n_ineq = int(eq.sum()), int((~eq).sum())
+    n_nonneg = n_ineq + 2 * nv
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.max_iter = max_iter
     settings.max_threads = 1
+    if time_limit_s is not None:
+        settings.time_limit = max(0.01, float(time_limit_s))
     solver = clarabel.DefaultSolver(sp.csc_matrix((nv, nv)), c, G, b,
                                     [clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg),
                                      clarabel.PSDTriangleConeT(d)], settings)
     sol = solver.solve()
     z = np.asarray(sol.z, dtype=float)
     if not np.all(np.isfinite(z)):
-        return Bound(-math.inf, "pair-sdp", {"status": str(sol.status)})
-    z[n_zero:n_zero + n_nonneg] = np.maximum(z[n_zero:n_zero + n_nonneg], 0.0)
+        return Bound(-math.inf, "pair-sdp", {"status": str(sol.status)}), None
+    z[n_zero:n_zero + n_ineq] = np.maximum(z[n_zero:n_zero + n_ineq], 0.0)
+    # the box rows' multipliers are dropped: minimizing over the box below is their best choice
+    # (never a lower value than any nonnegative ones), and it leaves the reduced costs whole
+    z[n_zero + n_ineq:n_zero + n_nonneg] = 0.0
     z[n_zero + n_nonneg:] = _project_psd_svec(z[n_zero + n_nonneg:], d, idx)
     # q'v >= (q + G'z)'v - b'z for feasible v (z in the dual cone); minimized over the box
     red = c + G.T @ z
     value = -float(b @ z) + float(np.minimum(red, 0.0).sum())
     magnitude = float(np.abs(z).sum() + np.abs(c).sum())
-    return Bound(_floor(value, magnitude), "pair-sdp",
-                 {"status": str(sol.status), "solver_objective": float(sol.obj_val),
-                  "iterations": int(sol.iterations)})
+    bound = Bound(_floor(value, magnitude), "pair-sdp",
+                  {"status": str(sol.status), "solver_objective": float(sol.obj_val),
+                   "iterations": int(sol.iterations)})
+    return bound, Certificate(bound.value, red, _layout(inst))

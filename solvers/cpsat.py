@@ -30,6 +30,14 @@ is worse than that solution already, so the optimum is unchanged.
 
 Open paths (``return_home`` false): arcs into home cost 0 (circuit); the lazy model adds a dummy
 end node joined to home by a fixed edge and to every beam at cost 0.
+
+Before the search (``relaxation``, see RELAXATIONS): certified lower bounds from
+:mod:`ckboo.bounds` and :mod:`ckboo.lp_bounds` (the pair LP; under long wall limits its Shor
+SDP). The best is the objective cut. With a warm start of objective U, each bound's Lagrangian
+certificate also fixes variables (``fixing``): a beam, pair or edge whose reduced cost exceeds
+U - bound is in no sequence of objective <= U, so the model leaves it out (or forces it). The
+warm start satisfies every fixing (checked), so the reduced model still holds an optimum, and
+its bound is a bound on the full problem.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from ortools.sat.python import cp_model
 from ckboo.atomic import write_text_atomic
 from ckboo.bounds import instance_bound
 from ckboo.instance import Instance
+from ckboo.lp_bounds import Fixings, fixings, pair_lp_certificate, sdp_certificate
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
@@ -61,6 +70,14 @@ DEFAULT_SCALE = 1e6
 # nodes 5.2 GB and 110 s).
 MAX_EXACT_BEAM_NODES = 300
 FORMULATIONS = ("circuit", "lazy")
+# Lower bounds computed before the search (ckboo/bounds.py, ckboo/lp_bounds.py): "qcr" the
+# solver-free ones only; "pair-lp" adds the pair LP (2-3 s on a 100-node instance, one thread);
+# "sdp" adds its Shor SDP too (70-210 s there); "auto" is the pair LP, and the SDP as well
+# under a wall limit of at least SDP_MIN_TIME_LIMIT_S.
+RELAXATIONS = ("auto", "qcr", "pair-lp", "sdp")
+SDP_MIN_TIME_LIMIT_S = 300.0
+SDP_SHARE = 0.5  # of the time left when the SDP starts: the search keeps the rest
+TRIANGLE_SHARE = 0.3  # of the time left, for triangle rounds under a wall limit
 
 
 class OutOfTime(Exception):
@@ -99,15 +116,23 @@ class _Model:
     """The shared part of both formulations: y, z, cardinality, dose and spread terms.
     Building counts against the wall limit: it stops with :class:`OutOfTime` at ``deadline``."""
 
-    def __init__(self, inst: Instance, scale: float, cap: float | None, deadline: float | None):
+    def __init__(self, inst: Instance, scale: float, cap: float | None, deadline: float | None,
+                 fix: Fixings | None = None):
         self.started = time.perf_counter()
         self.inst = inst
         self.deadline = deadline
+        self.fix = fix = fix or Fixings()
         self.scale = min(scale, safe_scale(inst, cap))
         self.m = cp_model.CpModel()
-        self.beams = [int(b) for b in inst.beam_nodes]
+        # beams fixed out by reduced costs are not in the model at all (see solve())
+        self.beams = [int(b) for b in inst.beam_nodes if int(b) not in fix.beams_out]
         self.y = {b: self.m.new_bool_var(f"y{b}") for b in self.beams}
         self.m.add(sum(self.y.values()) == inst.n_beams)
+        for b in fix.beams_in:
+            self.m.add(self.y[b] == 1)
+        for i, j in fix.pairs_in:
+            self.m.add(self.y[i] == 1)
+            self.m.add(self.y[j] == 1)
         # the objective as parallel lists (variable index, coefficient), written straight into
         # the model's proto by minimize(): cp_model's own minimize() of a 135 k-term sum took
         # 0.8 s in one piece, and nothing could look at the clock inside it
@@ -130,10 +155,25 @@ class _Model:
                     if cap is not None:
                         s = min(s, cap)
                     self.add_cost(self.coef(s), z)
+                    if (i, j) in fix.pairs_out:
+                        self.m.add(z == 0)
             for i in self.beams:
                 _check(deadline)
                 terms = [self.z[min(i, j), max(i, j)] for j in self.beams if j != i]
                 self.m.add(sum(terms) == (N - 1) * self.y[i])
+        if not self.z:  # no spread term: a pair fixed out is still a clause on y
+            for i, j in fix.pairs_out:
+                if i in self.y and j in self.y:
+                    self.m.add_bool_or([self.y[i].Not(), self.y[j].Not()])
+
+    def arc_allowed(self, i: int, j: int) -> bool:
+        """Whether arc i -> j may be in the model: allowed by the instance (or the free closing
+        arc of an open path) and not fixed out. Fixed edges are undirected; an open path's home
+        edge is its first leg only, and its closing arc is the 'ends here' choice."""
+        inst = self.inst
+        if j == inst.home and not inst.return_home:
+            return i not in self.fix.ends_out
+        return bool(inst.allowed[i, j]) and (min(i, j), max(i, j)) not in self.fix.edges_out
 
     def add_cost(self, coef: int, var: cp_model.IntVar) -> None:
         self.obj_vars.append(var.index)
@@ -260,11 +300,12 @@ class CpSatSolver(Solver):
     """Default budget: 5 units of CP-SAT's deterministic time (about 14 s of search on these
     2 cores, 17 s in all on patient1) in its interleaved, deterministic search, after an ILS
     warm start with the ``ils`` default work budget: the same objective, bound and sequence on
-    any machine. With a wall
-    limit only (a timing study) it runs CP-SAT's parallel portfolio instead, and the warm start
-    gets at most ``hint_fraction`` of the time. Either way the wall limit counts everything:
-    the warm start, building the model (which stops at the limit on large instances) and the
-    search."""
+    any machine; the pair LP before the search is deterministic too (one thread, dual simplex).
+    With a wall limit only (a timing study) it runs CP-SAT's parallel portfolio instead, the warm
+    start gets at most ``hint_fraction`` of the time, and from 300 s on the Shor SDP runs before
+    the search, for at most half of what is left. Either way the wall limit counts everything:
+    the warm start, the bounds, building the model (which stops at the limit on large
+    instances) and the search."""
 
     name = "cpsat"
     role = "exact"
@@ -274,12 +315,16 @@ class CpSatSolver(Solver):
 
     def __init__(self, formulation: str = "circuit", workers: int | None = None, hint: bool = True,
                  hint_fraction: float = 0.2, coupling: bool = True, use_bound: bool = True,
+                 relaxation: str = "auto", triangle_rounds: int = 0, fixing: bool = True,
                  profile: bool = False,
                  scale: float = DEFAULT_SCALE, log_path: str | Path | None = None) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {formulation!r}")
+        if relaxation not in RELAXATIONS:
+            raise SolverParameterError(f"solver 'cpsat': relaxation must be one of {RELAXATIONS}, "
+                                       f"got {relaxation!r}")
         for flag, v in (("hint", hint), ("coupling", coupling), ("use_bound", use_bound),
-                        ("profile", profile)):
+                        ("fixing", fixing), ("profile", profile)):
             if not isinstance(v, bool):
                 raise SolverParameterError(f"solver 'cpsat': {flag} must be true or false, got {v!r}")
         self.formulation = formulation
@@ -289,6 +334,9 @@ class CpSatSolver(Solver):
                                            open_low=True)
         self.coupling = coupling
         self.use_bound = use_bound
+        self.relaxation = relaxation
+        self.triangle_rounds = checked_int(self.name, "triangle_rounds", triangle_rounds, 0, 10_000)
+        self.fixing = fixing
         self.profile = profile
         self.scale = checked_float(self.name, "scale", scale, 1.0, 1e12)
         self.log_path = Path(log_path) if log_path else None
@@ -322,12 +370,9 @@ class CpSatSolver(Solver):
         if cap is not None:
             profile.append([time.perf_counter() - t0, "incumbent", cap])
         self._lower = None
-        if self.use_bound:  # certified, solver-free (ckboo/bounds.py); counts against the limit
-            lower = instance_bound(inst, deadline=tracker.deadline)
-            if math.isfinite(lower.value):
-                self._lower = lower.value
-                extras["instance_bound"] = {"value": lower.value, "method": lower.method}
-                profile.append([time.perf_counter() - t0, "bound", lower.value])
+        self._fix = Fixings()
+        if self.use_bound:  # certified bounds, before the search; they count against the limit
+            self._relax(inst, stop, tracker, cap, warm, extras, profile, t0)
         n_beam_nodes = inst.n_nodes - 1
         if n_beam_nodes > MAX_EXACT_BEAM_NODES:
             note = (f"exact model not built: {n_beam_nodes} beam nodes is above the "
@@ -384,6 +429,58 @@ class CpSatSolver(Solver):
                              wall_time_s=time.perf_counter() - t0, seed=seed, extras=extras)
 
     # ------------------------------------------------------------------------------------
+    def _relax(self, inst: Instance, stop: Stop, tracker: Tracker, cap: float | None,
+               warm: list[int] | None, extras: dict, profile: list, t0: float) -> None:
+        """The certified lower bounds, best first used as the objective cut (``self._lower``),
+        and the reduced-cost fixings of their certificates against the warm start
+        (``self._fix``): the solver-free bound, then the pair LP (``relaxation``), its triangle
+        rounds and the Shor SDP where the stop allows (see the class docstring)."""
+        found: dict[str, float] = {}
+
+        def record(name: str, value: float) -> None:
+            if math.isfinite(value):
+                found[name] = value
+                self._lower = value if self._lower is None else max(self._lower, value)
+                profile.append([time.perf_counter() - t0, "bound", value])
+
+        lower = instance_bound(inst, deadline=tracker.deadline)
+        record(lower.method, lower.value)
+        if math.isfinite(lower.value):
+            extras["instance_bound"] = {"value": lower.value, "method": lower.method}
+        certs = []
+        if self.relaxation in ("pair-lp", "sdp", "auto") and not tracker.out_of_time():
+            deadline = tracker.deadline
+            if self.triangle_rounds and deadline is not None:  # the rounds get a share of the time
+                deadline = time.perf_counter() + TRIANGLE_SHARE * tracker.remaining()
+            bound, cert = pair_lp_certificate(inst, triangle_rounds=self.triangle_rounds,
+                                              deadline=deadline)
+            record(bound.method, bound.value)
+            certs.append(cert)
+        if self._wants_sdp(stop) and not tracker.out_of_time():
+            left = tracker.remaining()
+            bound, cert = sdp_certificate(inst, time_limit_s=None if math.isinf(left)
+                                          else SDP_SHARE * left)
+            record(bound.method, bound.value)
+            certs.append(cert)
+        extras["relaxations"] = found
+        if self.fixing and cap is not None and warm is not None:
+            fix = Fixings()
+            for cert in certs:
+                if cert is not None:
+                    fix = fix.union(fixings(inst, cert, cap))
+            if fix.admits(inst.home, warm, inst.return_home):
+                self._fix = fix
+                extras["fixed"] = fix.counts()
+            else:  # cannot happen in exact arithmetic; never let it cut off the incumbent
+                extras.setdefault("warnings", []).append(
+                    "reduced-cost fixing would cut off the warm start: not applied")
+
+    def _wants_sdp(self, stop: Stop) -> bool:
+        if self.relaxation == "sdp":
+            return True
+        return (self.relaxation == "auto" and stop.kind != "work" and stop.time_limit_s is not None
+                and stop.time_limit_s >= SDP_MIN_TIME_LIMIT_S)
+
     def _run(self, model: cp_model.CpModel, tracker: Tracker, seed: int, log_lines: list[str],
              build_s: float) -> tuple[cp_model.CpSolver, int]:
         stop = tracker.stop
@@ -424,7 +521,7 @@ class CpSatSolver(Solver):
 
     def _solve_circuit(self, inst: Instance, cap, warm, tracker, seed, log_lines):
         self._dtime_used = 0.0
-        mod = _Model(inst, self.scale, cap, tracker.deadline)
+        mod = _Model(inst, self.scale, cap, tracker.deadline, self._fix)
         self._model_scale = mod.scale
         m = mod.m
         nodes = [inst.home, *mod.beams]
@@ -433,9 +530,8 @@ class CpSatSolver(Solver):
         for i in nodes:
             _check(mod.deadline)
             for j in nodes:
-                # open paths: the closing arc into home is fictitious, free and always allowed
-                free_return = j == inst.home and not inst.return_home
-                if i != j and (inst.allowed[i, j] or free_return):
+                # open paths: the closing arc into home is fictitious and free
+                if i != j and mod.arc_allowed(i, j):
                     x[i, j] = m.new_bool_var(f"x{i}_{j}")
                     arcs.append((i, j, x[i, j]))
                     mod.add_cost(mod.distance_cost(i, j), x[i, j])
@@ -477,7 +573,7 @@ class CpSatSolver(Solver):
 
     def _solve_lazy(self, inst: Instance, cap, warm, tracker, seed, log_lines):
         self._dtime_used = 0.0
-        mod = _Model(inst, self.scale, cap, tracker.deadline)
+        mod = _Model(inst, self.scale, cap, tracker.deadline, self._fix)
         self._model_scale = mod.scale
         m = mod.m
         home = inst.home
@@ -487,16 +583,17 @@ class CpSatSolver(Solver):
         for ai, i in enumerate(nodes):
             _check(mod.deadline)
             for j in nodes[ai + 1:]:
-                if not inst.allowed[i, j]:
-                    continue
                 a, b = min(i, j), max(i, j)
+                if not inst.allowed[i, j] or (a, b) in mod.fix.edges_out:
+                    continue
                 twice = inst.return_home and inst.n_beams == 1 and home in (a, b)
                 x[a, b] = (m.new_int_var(0, 2, f"x{a}_{b}") if twice
                            else m.new_bool_var(f"x{a}_{b}"))
                 mod.add_cost(mod.coef(inst.dist[a, b]), x[a, b])
         if not inst.return_home:
             for b in mod.beams:
-                x[b, end] = m.new_bool_var(f"x{b}_end")
+                if b not in mod.fix.ends_out:
+                    x[b, end] = m.new_bool_var(f"x{b}_end")
             x[home, end] = m.new_constant(1)
         incident: dict[int, list] = {}
         for (a, b), var in x.items():

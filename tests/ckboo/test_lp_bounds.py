@@ -3,6 +3,7 @@ paths, several K), valid for any multipliers (weak duality), cached by content."
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -11,15 +12,20 @@ import pytest
 from ckboo.bounds import instance_bound
 from ckboo.instance import load_instance
 from ckboo.lp_bounds import (
+    Fixings,
     _highs,
     _project_psd_svec,
     _rows,
     _svec_index,
     dual_value,
+    fixings,
     pair_lp_bound,
+    pair_lp_certificate,
     reporting_bound,
     sdp_bound,
+    sdp_certificate,
 )
+from ckboo.objective import evaluate
 from ckboo.paths import INSTANCES_DIR
 from tests.ckboo.test_bounds import CASES, _small, brute_force_optimum
 
@@ -165,3 +171,55 @@ def test_binding_triangle_cuts_raise_the_bound_and_stay_valid(seed, nb, N, K):
     assert cut.detail["cuts"] > 0 and cut.value > plain.value
     assert cut.value <= opt + 1e-12
     assert sdp_bound(inst).value <= opt + 1e-12
+
+
+def _all_sequences(inst):
+    for perm in itertools.permutations(inst.beam_nodes.tolist(), inst.n_beams):
+        b = evaluate(inst, list(perm))
+        if b.feasible:
+            yield list(perm), b.total
+
+
+FIXING_CASES = [c for c in CASES if c[2] >= 2][::3] + [
+    (seed, nb, N, K, seed % 2 == 0, 4 * (seed % 3)) for seed, nb, N, K in BINDING[:3]]
+
+
+@pytest.mark.parametrize("seed,nb,N,K,rh,nf", FIXING_CASES)
+def test_fixings_admit_every_sequence_up_to_the_incumbent(seed, nb, N, K, rh, nf):
+    """Reduced-cost fixing against an incumbent U must keep every sequence of objective <= U
+    (enumerated), for U at the optimum and a little above it, from the LP, its triangle rounds
+    and the SDP; and it must fix something (so that this test can fail)."""
+    inst = _small(seed, nb, N, K, rh, nf)
+    seqs = list(_all_sequences(inst))
+    if not seqs:
+        pytest.skip("infeasible case")
+    opt = min(v for _, v in seqs)
+    certs = [pair_lp_certificate(inst)[1], pair_lp_certificate(inst, triangle_rounds=5)[1],
+             sdp_certificate(inst)[1]]
+    fixed = 0
+    for cert in certs:
+        assert cert.value <= opt + 1e-12
+        for U in (opt, opt * 1.01, opt * 1.05):
+            fix = fixings(inst, cert, U)
+            fixed += sum(fix.counts().values())
+            for seq, v in seqs:
+                if v <= U:
+                    assert fix.admits(inst.home, seq, inst.return_home), (seq, v, U, fix.counts())
+    assert fixed > 0
+
+
+def test_fixings_admits_reads_every_kind_of_fixing():
+    home, seq = 0, [3, 1, 2]
+    assert Fixings().admits(home, seq, True)
+    for fix, closed in ((Fixings(beams_out=frozenset({1})), True),
+                        (Fixings(beams_in=frozenset({4})), True),
+                        (Fixings(pairs_out=frozenset({(2, 3)})), True),
+                        (Fixings(pairs_in=frozenset({(1, 4)})), True),
+                        (Fixings(edges_out=frozenset({(0, 2)})), True),  # the closing leg
+                        (Fixings(edges_out=frozenset({(1, 3)})), True),
+                        (Fixings(ends_out=frozenset({2})), False)):
+        assert not fix.admits(home, seq, closed), fix
+    assert Fixings(edges_out=frozenset({(0, 2)})).admits(home, seq, False)  # no closing leg
+    assert Fixings(ends_out=frozenset({2})).admits(home, seq, True)
+    both = Fixings(beams_out=frozenset({5})).union(Fixings(edges_out=frozenset({(1, 2)})))
+    assert both.counts()["beams_out"] == 1 and both.counts()["edges_out"] == 1

@@ -79,12 +79,16 @@ def _case(seed, nodes, N, K, frac, ret) -> Instance:
 
 @pytest.mark.parametrize("case", CASES, ids=[f"seed{c[0]}-n{c[1]}-N{c[2]}-K{c[3]}-f{c[4]}-r{c[5]}"
                                              for c in CASES])
-@pytest.mark.parametrize("formulation", ["circuit", "lazy"])
-def test_optimal_equals_enumeration(case, formulation):
+@pytest.mark.parametrize("formulation,hint", [("circuit", False), ("circuit", True), ("lazy", True)])
+def test_optimal_equals_enumeration(case, formulation, hint):
+    """With a warm start, the model is also reduced by the pair LP's reduced-cost fixing: it must
+    still prove the enumerated optimum."""
     inst = _case(*case)
     opt = brute_force(inst)
-    s = make_solver("cpsat", formulation=formulation, hint=formulation == "lazy").solve(
+    s = make_solver("cpsat", formulation=formulation, hint=hint).solve(
         inst, Stop(time_limit_s=60), 0)
+    if hint:
+        assert "fixed" in s.extras and "pair-lp" in s.extras["relaxations"]
     assert s.status == "optimal"
     assert s.objective == pytest.approx(opt, abs=TOL)
     assert evaluate(inst, s.sequence).feasible
@@ -163,3 +167,26 @@ def test_anytime_profile_records_the_certified_bound_then_cpsat_progress():
     first_bound = next(v for _, w, v in prof if w == "bound")
     assert first_bound == instance_bound(inst).value
     assert max(v for _, w, v in prof if w == "bound") <= sol.objective + 1e-6
+
+
+def test_reduced_cost_fixing_shrinks_the_model_and_keeps_the_optimum():
+    """On a 40-node instance the pair LP closes most of the gap: fixing drops many edges, and the
+    search on what is left still ends at the enumeration-free reference (no fixing)."""
+    inst = random_instance(601, GeneratorConfig(n_beam_nodes=40, n_beams=6))
+    stop = Stop(deterministic_time=20.0)
+    fixed = make_solver("cpsat").solve(inst, stop, 0)
+    plain = make_solver("cpsat", fixing=False).solve(inst, stop, 0)
+    assert fixed.extras["fixed"]["edges_out"] > 0 and "fixed" not in plain.extras
+    assert fixed.status == plain.status == "optimal"
+    assert fixed.objective == pytest.approx(plain.objective, abs=TOL)
+
+
+def test_relaxation_choice_and_the_sdp_under_a_long_wall_limit():
+    inst = random_instance(4, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+    qcr = make_solver("cpsat", relaxation="qcr").solve(inst, Stop(deterministic_time=0.5), 0)
+    assert set(qcr.extras["relaxations"]) <= {"qcr", "combinatorial"} and "fixed" in qcr.extras
+    sdp = make_solver("cpsat", relaxation="sdp").solve(inst, Stop(deterministic_time=0.5), 0)
+    assert {"pair-lp", "pair-sdp"} <= set(sdp.extras["relaxations"])
+    assert sdp.extras["relaxations"]["pair-sdp"] <= sdp.objective + 1e-9
+    with pytest.raises(ValueError, match="relaxation"):
+        make_solver("cpsat", relaxation="gurobi")
