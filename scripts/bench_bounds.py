@@ -9,10 +9,13 @@ three patients and the first validation instances, through the one runner and a 
 - ``results/bench/bounds_summary.csv``: gap at 10 / 60 / 600 s per instance;
 - ``results/bench/bounds.png``: the picture a Gurobi user expects, one panel per instance.
 
-The first bound event is the certified QCR/combinatorial bound (``ckboo/bounds.py``), which
-CP-SAT receives as an objective cut; later ones are CP-SAT's own.
+The first bound events are the certified bounds computed before the search (the QCR /
+combinatorial bound of ``ckboo/bounds.py``, the pair LP and, from 300 s limits on, its Shor SDP
+in ``ckboo/lp_bounds.py``); the best is CP-SAT's objective cut, and their reduced costs fix
+variables against the warm start. Later events are CP-SAT's own, on that reduced model.
 
-    python scripts/bench_bounds.py --patients-limit 600 --validation 10 --validation-limit 60
+    python scripts/bench_bounds.py --patients-limit 600 --validation 10 --validation-limit 60 \
+        --workers 2 --threads 1
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from ckboo.atomic import write_text_atomic  # noqa: E402
+from ckboo.executors import make_executor  # noqa: E402
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
 from ckboo.instance import load_instance  # noqa: E402
 from ckboo.jobstore import JobStore  # noqa: E402
@@ -87,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--validation", type=int, default=10, help="how many validation instances")
     ap.add_argument("--validation-limit", type=float, default=60.0)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--workers", type=int, default=1, help="jobs at once (local processes)")
+    ap.add_argument("--threads", type=int, default=None, help="threads per job")
     ap.add_argument("--plot-only", action="store_true", help="redraw bounds.png from the CSVs")
     a = ap.parse_args(argv)
     if a.plot_only:
@@ -103,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             continue
         items = [LoadedInstance(p, load_instance(p)) for p in paths]
         spec = SolverSpec("cpsat", params={"profile": True}, stops=(Stop(time_limit_s=limit),))
-        res = run(make_jobs(items, [spec], (0,)), store=store, desc=f"cpsat {limit:g} s")
+        res = run(make_jobs(items, [spec], (0,)), make_executor(a.workers, threads=a.threads),
+                  store=store, desc=f"cpsat {limit:g} s")
         for job, out in res.pairs():
             sol = out.solution
             if sol is None:
