@@ -52,6 +52,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass
 from importlib.metadata import version
@@ -223,12 +225,31 @@ def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.nda
     return c, A, np.r_[np.full(b_ub.size, -np.inf), b_eq], np.r_[b_ub, b_eq]
 
 
+def _new_highs():
+    """``highspy.Highs()`` without its banner: highspy 1.16 prints two lines to the process's
+    stdout (fd 1, below Python) in the constructor, before ``output_flag`` can be set (HiGHS
+    issues 1702, 2749), once per process: in every worker of a sweep. fd 1 points at
+    /dev/null for the constructor only."""
+    import highspy  # tested: imports before or after OR-Tools alike (highspy 1.16, ortools 9.15)
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            h = highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    return h
+
+
 def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
     """A HiGHS instance holding the LP: one thread, fixed seed, dual simplex (deterministic, and
     warm-started from its basis when cut rows are added)."""
-    import highspy  # tested: imports before or after OR-Tools alike (highspy 1.16, ortools 9.15)
+    import highspy
 
-    h = highspy.Highs()
+    h = _new_highs()
     for k, v in (("output_flag", False), ("threads", 1), ("random_seed", 0), ("solver", "simplex"),
                  ("simplex_strategy", 1)):
         h.setOptionValue(k, v)
