@@ -126,6 +126,27 @@ def _rows(df: pd.DataFrame, instance: str) -> pd.DataFrame:
     return df[df["instance"] == instance]
 
 
+def bound_origin(df: pd.DataFrame, instance: str, source: str) -> str:
+    """Where a solver's bound came from, for the text: a bound ``cpsat`` proved is either one it
+    computed before its search (its ``extras.relaxations``: the pair LP or the Shor SDP) or its
+    own search's. Anything else is named as it is."""
+    rows = _rows(df, instance)
+    own = rows[rows["method"] == source] if "method" in rows else rows.iloc[:0]
+    if own.empty:
+        return source
+    try:
+        extras = json.loads(own["extras"].iloc[0])
+        bound, relax = float(extras["bound"]), dict(extras.get("relaxations", {}))
+    except (KeyError, TypeError, ValueError):
+        return source
+    if not relax:
+        return source
+    name, value = max(relax.items(), key=lambda kv: kv[1])
+    if bound <= float(value) + 1e-9:
+        return f"{source} (its `{name}`, computed before the search)"
+    return f"{source} (its own search, above its `{name}` of {float(value):.3f})"
+
+
 def _value(df: pd.DataFrame, instance: str, method: str, col: str) -> float:
     r = df[(df["instance"] == instance) & (df["method"] == method) & (df["sequence"] != "")]
     return float(r[col].iloc[0]) if len(r) else math.nan
@@ -397,10 +418,11 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         rows = _rows(df, inst)
         src = next((str(v) for v in rows.get("bound_source", pd.Series(dtype=str)) if isinstance(v, str)),
                    "none")
+        src = bound_origin(df, inst, src)
         L += [f"Proven gap: each row's objective against the best certified lower bound on this "
               f"instance, {fmt_number(bound, '.3f')}, from {src} (`pair-lp`: the LP over chosen "
-              "pairs of `ckboo/lp_bounds.py`; `qcr`: the convex reformulation bound of "
-              "`ckboo/bounds.py`; both recomputable from the instance file; a "
+              "pairs of `ckboo/lp_bounds.py`, `pair-sdp` its Shor SDP; `qcr`: the convex "
+              "reformulation bound of `ckboo/bounds.py`; all recomputable from the instance file; a "
               "solver name: the bound that solver proved in this run). `routing` (OR-Tools) "
               "cannot see the spread term; its row is scored with the full objective.", "",
               "Derived: treatment time and objective relative to the clinical path and the exact "

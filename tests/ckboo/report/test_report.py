@@ -168,3 +168,17 @@ def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
     # and so is one whose files changed since (another fingerprint recorded)
     pd.DataFrame([{**row, "instances_sha256": "0" * 64}]).to_csv(csv, index=False)
     assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
+
+
+def test_bound_origin_names_the_relaxation_or_the_search():
+    def df(bound, relax):
+        extras = json.dumps({"bound": bound, "relaxations": relax})
+        return pd.DataFrame([{"instance": "p", "method": "cpsat", "extras": extras},
+                             {"instance": "p", "method": "ils", "extras": "{}"}])
+
+    sdp = {"qcr": 9.1, "pair-lp": 9.74, "pair-sdp": 10.52}
+    assert report.bound_origin(df(10.52, sdp), "p", "cpsat") == \
+        "cpsat (its `pair-sdp`, computed before the search)"
+    assert report.bound_origin(df(10.6, sdp), "p", "cpsat").startswith("cpsat (its own search")
+    assert report.bound_origin(df(10.6, {}), "p", "cpsat") == "cpsat"
+    assert report.bound_origin(df(10.6, sdp), "p", "pair-lp") == "pair-lp"
