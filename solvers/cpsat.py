@@ -77,6 +77,9 @@ FORMULATIONS = ("circuit", "lazy")
 RELAXATIONS = ("auto", "qcr", "pair-lp", "sdp")
 SDP_MIN_TIME_LIMIT_S = 300.0
 SDP_SHARE = 0.5  # of the time left when the SDP starts: the search keeps the rest
+# Clarabel sets up and factorizes the SDP's KKT system before it first looks at its clock: 7-14 s
+# on a 100-node instance here (2 cores, loaded). With less than this left, the SDP is skipped.
+SDP_MIN_LEFT_S = 60.0
 TRIANGLE_SHARE = 0.3  # of the time left, for triangle rounds under a wall limit
 
 
@@ -456,8 +459,8 @@ class CpSatSolver(Solver):
                                               deadline=deadline)
             record(bound.method, bound.value)
             certs.append(cert)
-        if self._wants_sdp(stop) and not tracker.out_of_time():
-            left = tracker.remaining()
+        left = tracker.remaining()
+        if self._wants_sdp(stop) and left >= SDP_MIN_LEFT_S:
             bound, cert = sdp_certificate(inst, time_limit_s=None if math.isinf(left)
                                           else SDP_SHARE * left)
             record(bound.method, bound.value)

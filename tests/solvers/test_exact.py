@@ -190,3 +190,14 @@ def test_relaxation_choice_and_the_sdp_under_a_long_wall_limit():
     assert sdp.extras["relaxations"]["pair-sdp"] <= sdp.objective + 1e-9
     with pytest.raises(ValueError, match="relaxation"):
         make_solver("cpsat", relaxation="gurobi")
+
+
+def test_the_sdp_is_skipped_when_too_little_time_is_left():
+    """Clarabel's set-up is not interruptible: under a short wall limit the SDP must not start,
+    or the limit would be overrun by its set-up alone."""
+    inst = random_instance(10)  # 100 nodes
+    t0 = time.perf_counter()
+    s = make_solver("cpsat", relaxation="sdp").solve(inst, Stop(time_limit_s=5.0), 0)
+    wall = time.perf_counter() - t0
+    assert wall <= 1.1 * 5.0 + 0.5, f"{wall:.2f} s for a 5 s limit"
+    assert "pair-sdp" not in s.extras["relaxations"] and "pair-lp" in s.extras["relaxations"]
