@@ -208,6 +208,12 @@ def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, 
         c'v = (c - A' lam)'v + lam'(A v) >= sum_k min(0, (c - A' lam)_k) + sum_r min(lam_r lo_r, lam_r hi_r).
 
     Returns (value, magnitude of the terms, for rounding)."""
+    return _dual_parts(c, A, lo, hi, lam)[:2]
+
+
+def _dual_parts(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
+                ) -> tuple[float, float, np.ndarray]:
+    """:func:`dual_value`'s (value, magnitude) and the reduced costs c - A' lam behind them."""
     lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
     lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
     with np.errstate(invalid="ignore"):
@@ -215,7 +221,7 @@ def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, 
     red = c - A.T @ lam
     value = float(row.sum()) + float(np.minimum(red, 0.0).sum())
     magnitude = float(np.abs(lam).sum() + np.abs(c).sum())
-    return value, magnitude
+    return value, magnitude, red
 
 
 def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
@@ -392,15 +398,6 @@ def fixings(inst: Instance, cert: Certificate, incumbent: float) -> Fixings:
                    edges_out=frozenset(edges), ends_out=ends)
 
 
-def _certified(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
-               ) -> tuple[float, float, np.ndarray]:
-    """(value, magnitude, reduced costs) of :func:`dual_value` for row multipliers ``lam``."""
-    lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
-    lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
-    value, magnitude = dual_value(c, A, lo, hi, lam)
-    return value, magnitude, c - A.T @ lam
-
-
 def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
                   deadline: float | None = None) -> Bound:
     """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
@@ -435,7 +432,7 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
         if not sol.dual_valid:
             break
         lp_obj = float(h.getInfo().objective_function_value)
-        value, mag, red = _certified(c, A, lo, hi, np.asarray(sol.row_dual))
+        value, mag, red = _dual_parts(c, A, lo, hi, np.asarray(sol.row_dual))
         if value > best:
             best, magnitude, reduced = value, mag, red
         profile.append((round(time.perf_counter() - t0, 3), round(best, 6)))
