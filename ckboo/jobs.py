@@ -3,7 +3,8 @@
 A :class:`Job` carries its :class:`Instance` itself (not a path), so a worker on another
 machine needs no shared file system. Its :attr:`Job.key` names the result in the job store: a
 hash of the instance's content, the solver, its resolved parameters and fingerprint (e.g. the
-checkpoint's hash), the stop, the seed and the code version (a hash of the package's sources).
+checkpoint's hash), the stop, the seed and the code version (a hash of the sources that solver
+depends on: :func:`solver_code`).
 Change any of them and the job is computed again; change none and it is read back.
 
 :func:`execute` is what a worker runs, in this process, a local worker process or a Dask
@@ -18,7 +19,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import cache, cached_property
 from pathlib import Path
 from typing import Any
 
@@ -28,23 +29,91 @@ from ckboo.stop import Stop
 from ckboo.threads import set_job_threads
 
 REPO = Path(__file__).resolve().parent.parent
-# The code a job's result depends on: the core, the agent's pieces and the solvers. Editing the
-# report, the runner or the planning layer does not invalidate stored solves.
-SOLVING_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
-                "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/feasibility.py",
-                "ckboo/bounds.py", "ckboo/lp_bounds.py", "ckboo/rl", "solvers")
+# The code every job's result depends on. Beyond it, a job depends on its solver's module and on
+# what that imports from this repository, transitively (``solver_code``): editing the exact
+# solver re-keys its jobs, not the DQN's. Editing the report or the runner re-keys nothing.
+CORE_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
+             "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/feasibility.py")
+LOCAL_PACKAGES = ("ckboo", "solvers")
 
 
-@lru_cache(maxsize=1)
-def code_version() -> str:
-    """sha256 over the solving code's Python sources (sorted paths and contents), so results
-    of edited solvers are never mistaken for the current code's."""
+def _module_file(name: str) -> Path | None:
+    """The source file of a module of this repository (a package's ``__init__.py``), or None."""
+    if name.split(".")[0] not in LOCAL_PACKAGES:
+        return None
+    base = REPO.joinpath(*name.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def _imports(f: Path) -> set[Path]:
+    """The repository files that ``f``'s import statements name, anywhere in it (also those
+    inside functions): a module, or a package and the submodules imported from it."""
+    import ast
+
+    # the package relative imports start from: a module's parent; for __init__, its own package
+    package = ".".join(f.relative_to(REPO).with_suffix("").parts).rpartition(".")[0]
+    found: set[Path] = set()
+    for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"), str(f))):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*parent, *([base] if base else [])])
+            names = [base, *(f"{base}.{a.name}" for a in node.names)]
+        for name in names:
+            target = _module_file(name)
+            if target is not None:
+                found.add(target)
+    return found
+
+
+@cache
+def solver_code(module: str) -> tuple[str, ...]:
+    """The files a solver's module depends on: the core, the module, what it imports from the
+    repository (transitively), and the packages' ``__init__`` files on the way (read, not
+    followed: ``solvers/__init__`` imports every solver). Sorted repository paths."""
+    start = _module_file(module)
+    files = {REPO / c for c in CORE_CODE}
+    todo = [start] if start is not None else []
+    seen: set[Path] = set()
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        todo += sorted(_imports(f) - seen)
+    for f in list(seen):
+        for parent in f.relative_to(REPO).parents:
+            init = REPO / parent / "__init__.py"
+            if parent.parts and init.is_file():
+                files.add(init)
+    return tuple(sorted(str(f.relative_to(REPO)) for f in files | seen))
+
+
+@cache
+def code_version(solver: str) -> str:
+    """sha256 over the sources a solver's results depend on (:func:`solver_code`: sorted paths
+    and contents), so results of edited code are never mistaken for the current code's. A
+    solver defined outside this repository (a plugin) adds its own file."""
+    import inspect
+
+    from ckboo.registry import solver_class
+
+    cls = solver_class(solver)
+    paths = [REPO / p for p in solver_code(cls.__module__)]
+    own = Path(inspect.getfile(cls)).resolve()
+    if own not in paths:
+        paths.append(own)
     h = hashlib.sha256()
-    for entry in SOLVING_CODE:
-        path = REPO / entry
-        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
-            h.update(str(f.relative_to(REPO)).encode())
-            h.update(f.read_bytes())
+    for f in paths:
+        h.update(str(f.relative_to(REPO) if REPO in f.parents else f.name).encode())
+        h.update(f.read_bytes())
     return h.hexdigest()
 
 
@@ -70,7 +139,7 @@ class Job:
                 "params": {k: _jsonable(v) for k, v in resolved_parameters(self.solver,
                                                                           dict(self.params)).items()},
                 "fingerprint": dict(self.fingerprint), "stop": self.stop.as_dict(),
-                "seed": self.seed, "code": code_version()}
+                "seed": self.seed, "code": code_version(self.solver)}
 
     @cached_property
     def key(self) -> str:
