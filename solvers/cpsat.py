@@ -586,9 +586,9 @@ class CpSatSolver(Solver):
         for ai, i in enumerate(nodes):
             _check(mod.deadline)
             for j in nodes[ai + 1:]:
-                a, b = min(i, j), max(i, j)
-                if not inst.allowed[i, j] or (a, b) in mod.fix.edges_out:
+                if not mod.arc_allowed(i, j):  # j is never home here: the edge i-j as such
                     continue
+                a, b = min(i, j), max(i, j)
                 twice = inst.return_home and inst.n_beams == 1 and home in (a, b)
                 x[a, b] = (m.new_int_var(0, 2, f"x{a}_{b}") if twice
                            else m.new_bool_var(f"x{a}_{b}"))
