@@ -14,10 +14,10 @@ CP-SAT where the exact benchmark found better) and every row of this benchmark.
 ``ksweep``: the validation node sets with K in {0, 0.001, 0.002, 0.005, 0.01, 0.02}: dqn vs the
 heuristic. -> ``results/bench/k_sweep.csv``.
 
-``budget``: dqn-search against heuristic-ls, both at a 0.2 s total wall-clock budget (a timing
-study, so the one place a wall clock decides), on validation and every family; dqn-search's
-rollout count k (1, 2, 4 or 8) is chosen on validation.
--> ``results/bench/budget_0.2s.csv``.
+``budget``: dqn-search against heuristic-ls, both at a 0.2 s total wall-clock budget
+(``--budget-s``; a timing study, so the one place a wall clock decides), on validation and every
+family; dqn-search's rollout count k (1, 2, 4 or 8) is chosen on validation.
+-> ``results/bench/budget_0.2s.csv`` (``budget_<S>s.csv``).
 
 ``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
 one busy-loop process beside it, at the solver's one thread and at torch's default.
@@ -155,18 +155,19 @@ def ksweep_part(ckpt: str, workers: int) -> pd.DataFrame:
     return k
 
 
-def budget_part(ckpt: str, ks=(1, 2, 4, 8)) -> pd.DataFrame:
+def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFrame:
     """Serial on purpose: a wall-clock budget is only meaningful on an otherwise idle machine.
-    dqn-search's rollout count k is chosen on validation (the mean at 0.2 s) among ``ks``,
+    dqn-search's rollout count k is chosen on validation (the mean at this budget) among ``ks``,
     then used on every family."""
-    stop = Stop(time_limit_s=0.2)
+    stop = Stop(time_limit_s=seconds)
+    tag = f"{seconds:g} s"
     val = load_all(instance_files(sets()["validation"]))
     by_k = {}
     for k in ks:
         df = solve(val, [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k}, stops=(stop,))],
-                   1, f"0.2 s: validation, k = {k}")
+                   1, f"{tag}: validation, k = {k}")
         by_k[k] = df["objective"].mean()
-        print(f"0.2 s validation dqn-search k = {k}: {by_k[k]:.4f}")
+        print(f"{tag} validation dqn-search k = {k}: {by_k[k]:.4f}")
     k_best = min(by_k, key=by_k.get)
     rows = []
     for name, where in sets().items():
@@ -175,16 +176,16 @@ def budget_part(ckpt: str, ks=(1, 2, 4, 8)) -> pd.DataFrame:
         files = instance_files(where)
         sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k_best}, stops=(stop,)),
               SolverSpec("heuristic-ls", stops=(stop,))]
-        df = solve(load_all(files), sp, 1, f"0.2 s: {name}")
+        df = solve(load_all(files), sp, 1, f"{tag}: {name}")
         piv = df.pivot(index="instance", columns="method", values="objective")
         rows.append({"set": name, "k": k_best, "dqn-search": piv["dqn-search"].mean(),
                      "heuristic-ls": piv["heuristic-ls"].mean(),
                      "dqn_search_wins": int((piv["dqn-search"] < piv["heuristic-ls"] - 1e-9).sum()),
                      "n": len(piv), "dqn_search_unsolved": int(piv["dqn-search"].isna().sum())})
-        print(f"0.2 s {name:<16} dqn-search (k = {k_best}) {rows[-1]['dqn-search']:.4f}  heuristic-ls "
+        print(f"{tag} {name:<16} dqn-search (k = {k_best}) {rows[-1]['dqn-search']:.4f}  heuristic-ls "
               f"{rows[-1]['heuristic-ls']:.4f}  wins {rows[-1]['dqn_search_wins']}/{len(piv)}")
     b = pd.DataFrame(rows)
-    write_text_atomic(BENCH / "budget_0.2s.csv", b.to_csv(index=False, float_format="%.6g"))
+    write_text_atomic(BENCH / f"budget_{seconds:g}s.csv", b.to_csv(index=False, float_format="%.6g"))
     return b
 
 
@@ -232,6 +233,8 @@ def main() -> None:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--parts", default="families,ksweep,budget,threads")
+    p.add_argument("--budget-s", type=float, default=0.2,
+                   help="budget part: the total wall-clock budget of both solvers (seconds)")
     p.add_argument("--methods", default=",".join(METHODS),
                    help="families part only: run a subset (fills the job store, writes no table)")
     a = p.parse_args()
@@ -246,7 +249,7 @@ def main() -> None:
     if "ksweep" in parts:
         ksweep_part(a.checkpoint, a.workers)
     if "budget" in parts:
-        budget_part(a.checkpoint)
+        budget_part(a.checkpoint, a.budget_s)
 
 
 if __name__ == "__main__":
