@@ -242,6 +242,10 @@ def main() -> None:
     unknown = set(parts) - {"families", "ksweep", "budget", "threads"}
     if unknown:
         raise SystemExit(f"bench_generalization: unknown part(s) {sorted(unknown)}")
+    try:
+        Stop(time_limit_s=a.budget_s)
+    except ValueError as exc:  # before any part runs
+        p.error(f"--budget-s: {exc}")
     if "threads" in parts:
         threads_part(a.checkpoint)
     if "families" in parts:
