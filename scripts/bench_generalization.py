@@ -1,7 +1,7 @@
 """Generalization benchmark of the learned solvers (issue 12's targets; figures in the note).
 
     python scripts/bench_generalization.py [--workers 1] [--checkpoint solvers/checkpoints/dqn.pt]
-        [--parts families,ksweep,budget,threads]
+        [--parts families,ksweep,budget,augment,threads]
 
 ``families``: every method at its default work budget on each held-out family of
 ``instances/generalization/`` (50 instances each), on validation, test and each patient; per set
@@ -18,6 +18,12 @@ heuristic. -> ``results/bench/k_sweep.csv``.
 (``--budget-s``; a timing study, so the one place a wall clock decides), on validation and every
 family; dqn-search's rollout count k (1, 2, 4 or 8) is chosen on validation.
 -> ``results/bench/budget_0.2s.csv`` (``budget_<S>s.csv``).
+
+``augment``: greedy dqn over k symmetric copies of each instance (``dqn`` with ``augment=k``,
+POMO's instance augmentation) against the plain rollout and the heuristic. k is chosen on
+validation among 1, 4, 8, 16, 32: the smallest whose mean gap to the best known is within 5 %
+(issue 12's target), else the best; every other set then runs at that k only (held out).
+-> ``results/bench/dqn_augment.csv``.
 
 ``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
 one busy-loop process beside it, at the solver's one thread and at torch's default.
@@ -41,7 +47,13 @@ import pandas as pd
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
-from ckboo.fingerprint import current_best_known, fingerprint, instance_files, relative
+from ckboo.fingerprint import (
+    current_best_known,
+    fingerprint,
+    instance_files,
+    reevaluates,
+    relative,
+)
 from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
 from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
@@ -50,6 +62,8 @@ from solvers.dqn import DEFAULT_CHECKPOINT
 
 METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "ils", "random")
 K_VALUES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02)
+AUGMENT_K = (1, 4, 8, 16, 32)
+AUGMENT_TARGET_GAP = 0.05
 BENCH = RESULTS_DIR / "bench"
 
 
@@ -189,6 +203,66 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
     return b
 
 
+def patients_best_known(files: list[Path]) -> dict[str, float]:
+    """A patient has no best_known.csv: its best row of compare.py's ``results/table1.csv``
+    (every method, ILS and the exact search included), where the row is current for its file."""
+    t1 = RESULTS_DIR / "table1.csv"
+    if not t1.is_file():
+        return {}
+    from ckboo.instance import load_instance
+
+    df = pd.read_csv(t1, keep_default_na=False)
+    out = {}
+    for f in files:
+        inst = load_instance(f)
+        rows = df[(df["instance"] == inst.name) & (df["sequence"] != "")]
+        ok = [float(r.objective) for r in rows.itertuples() if reevaluates(inst, r.sequence, r.objective)]
+        if ok:
+            out[inst.name] = min(ok)
+    return out
+
+
+def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
+    """k chosen on validation, then measured once on every held-out set."""
+    def run_set(name: str, ks) -> pd.DataFrame:
+        files = instance_files(sets()[name])
+        sp = [SolverSpec("dqn", params={"checkpoint": ckpt, "augment": k}, label=f"dqn x{k}")
+              for k in ks]
+        df = solve(load_all(files), sp + [SolverSpec("heuristic")], workers, f"augment: {name}")
+        df["k"] = [int(m[5:]) if m.startswith("dqn x") else 0 for m in df["method"]]
+        best = best_known_file(files) or patients_best_known(files)
+        ref = df.groupby("instance")["objective"].min()
+        df["ref"] = [min(ref[i], best.get(i, np.inf)) for i in df["instance"]]
+        df["gap"] = df["objective"] / df["ref"] - 1.0
+        return df
+
+    val = run_set("validation", AUGMENT_K)
+    gaps = {k: float(val[val["k"] == k]["gap"].mean()) for k in AUGMENT_K}
+    within = [k for k in AUGMENT_K if gaps[k] <= AUGMENT_TARGET_GAP]
+    k_best = within[0] if within else min(gaps, key=gaps.get)
+    print("augment, validation gap by k: " + ", ".join(f"{k}: {100 * g:.2f} %" for k, g in gaps.items())
+          + f" -> k = {k_best}")
+    rows = []
+    for name in sets():
+        df = val if name == "validation" else run_set(name, sorted({1, k_best}))
+        heur = df[df["method"] == "heuristic"].set_index("instance")["objective"]
+        for k in (AUGMENT_K if name == "validation" else sorted({1, k_best})):
+            part = df[df["k"] == k].set_index("instance")
+            rows.append({"set": name, "k": k, "chosen": k == k_best, "n": len(part),
+                         "mean": part["objective"].mean(), "gap_pct": 100 * part["gap"].mean(),
+                         "max_gap_pct": 100 * part["gap"].max(),
+                         "heuristic_mean": heur.mean(),
+                         "below_heuristic": bool(part["objective"].mean() < heur.mean()),
+                         "wins_vs_heuristic": int((part["objective"] < heur[part.index] - 1e-9).sum()),
+                         "median_time_s": part["time_s"].median()})
+        print(f"augment {name:<16} " + "  ".join(
+            f"k={r['k']}: {r['mean']:.4f} ({r['gap_pct']:.2f} %)" for r in rows if r["set"] == name)
+            + f"  heuristic {heur.mean():.4f}")
+    out = pd.DataFrame(rows)
+    write_text_atomic(BENCH / "dqn_augment.csv", out.to_csv(index=False, float_format="%.6g"))
+    return out
+
+
 def threads_part(ckpt: str) -> pd.DataFrame:
     import torch
 
@@ -232,14 +306,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--parts", default="families,ksweep,budget,threads")
+    p.add_argument("--parts", default="families,ksweep,budget,augment,threads")
     p.add_argument("--budget-s", type=float, default=0.2,
                    help="budget part: the total wall-clock budget of both solvers (seconds)")
     p.add_argument("--methods", default=",".join(METHODS),
                    help="families part only: run a subset (fills the job store, writes no table)")
     a = p.parse_args()
     parts = [x.strip() for x in a.parts.split(",") if x.strip()]
-    unknown = set(parts) - {"families", "ksweep", "budget", "threads"}
+    unknown = set(parts) - {"families", "ksweep", "budget", "augment", "threads"}
     if unknown:
         raise SystemExit(f"bench_generalization: unknown part(s) {sorted(unknown)}")
     try:
@@ -254,6 +328,8 @@ def main() -> None:
         ksweep_part(a.checkpoint, a.workers)
     if "budget" in parts:
         budget_part(a.checkpoint, a.budget_s)
+    if "augment" in parts:
+        augment_part(a.checkpoint, a.workers)
 
 
 if __name__ == "__main__":

@@ -4,12 +4,14 @@ hand).
     python scripts/update_readme.py results [--scaling results/bench/scaling.csv]
                                             [--exact results/bench/exact600]
                                             [--generalization results/bench/generalization.csv]
+                                            [--augment results/bench/dqn_augment.csv]
 
 Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) of the compare.py folder and
 replaces the text between ``<!-- results:begin -->`` and ``<!-- results:end -->``; likewise the
 scaling table (``scaling:``) from ``scripts/bench_scaling.py``'s CSV and the exact benchmark
 (``exact:``) from the ``sweeps/exact600.toml`` run, and the generalization table
-(``generalization:``) from ``scripts/bench_generalization.py`` (the same table report.md shows).
+(``generalization:``) from ``scripts/bench_generalization.py`` (the same table report.md shows)
+and its augmentation table (``augment:``).
 """
 
 from __future__ import annotations
@@ -143,6 +145,24 @@ def table_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def augment_markdown(df: pd.DataFrame) -> str:
+    """Plain greedy dqn against the best of k augmented views, k chosen on validation."""
+    k = int(df.loc[df["chosen"].astype(bool), "k"].iloc[0])
+    val = df[df["set"] == "validation"].sort_values("k")
+    choice = ", ".join(f"k = {int(r.k)}: {r.gap_pct:.2f} %" for r in val.itertuples())
+    lines = [f"k chosen on validation (mean gap to the best known; the smallest k within 5 %): "
+             f"{choice}.", "",
+             f"| set | n | `dqn` | `dqn` x{k} | `heuristic` | x{k} wins vs heuristic | "
+             f"x{k} median time (s) |", "|---|--:|--:|--:|--:|--:|--:|"]
+    for name, g in df.groupby("set", sort=False):
+        one = g[g["k"] == 1].iloc[0]
+        aug = g[g["k"] == k].iloc[0]
+        lines.append(f"| {name} | {int(aug.n)} | {one['mean']:.3f} (+{one.gap_pct:.1f} %) | "
+                     f"{aug['mean']:.3f} (+{aug.gap_pct:.1f} %) | {aug.heuristic_mean:.3f} | "
+                     f"{int(aug.wins_vs_heuristic)}/{int(aug.n)} | {aug.median_time_s:.3f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("results", type=Path, help="a compare.py output folder")
@@ -150,6 +170,7 @@ def main() -> None:
     p.add_argument("--scaling", type=Path, help="scripts/bench_scaling.py's CSV")
     p.add_argument("--exact", type=Path, help="the exact benchmark's compare.py folder")
     p.add_argument("--generalization", type=Path, help="scripts/bench_generalization.py's CSV")
+    p.add_argument("--augment", type=Path, help="its augmentation CSV (dqn_augment.csv)")
     a = p.parse_args()
     df = pd.read_csv(a.results / "table1.csv")
     info = json.loads((a.results / "run.json").read_text())
@@ -167,6 +188,8 @@ def main() -> None:
 
         text = replace_block(text, "generalization",
                              "\n".join(generalization_md(a.generalization, df)), a.readme)
+    if a.augment is not None:
+        text = replace_block(text, "augment", augment_markdown(pd.read_csv(a.augment)), a.readme)
     write_text_atomic(a.readme, text)
     print(f"updated {a.readme}")
 

@@ -21,6 +21,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, checked_float, checked_int, register
@@ -105,7 +107,14 @@ class _CheckpointSolver(Solver):
 @register
 class DqnGreedy(_CheckpointSolver):
     """The paper's DQN: one greedy rollout (no budget to spend; a wall limit is checked after
-    every decoding step, and a decode it cuts short gives status ``unknown``)."""
+    every decoding step, and a decode it cuts short gives status ``unknown``).
+
+    ``augment=k`` > 1 decodes k views of the instance in one batch (the node coordinates the
+    network reads, rotated or mirrored about the isocenter; the costs stay the instance's:
+    :func:`ckboo.rl.policy.augmented`) and keeps the best rollout: POMO's instance
+    augmentation, greedy in each view. The default 1 is the paper's method. Measured on
+    validation and per set in ``results/bench/dqn_augment.csv``
+    (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k."""
 
     name = "dqn"
     role = "learned"
@@ -114,26 +123,37 @@ class DqnGreedy(_CheckpointSolver):
     headline = True
     training_dir = DEFAULT_CHECKPOINT.parent  # the shipped checkpoint's log (report Figure 4)
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT) -> None:
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, augment: int = 1) -> None:
         self.checkpoint = str(checkpoint)
+        self.augment = checked_int(self.name, "augment", augment, 1, 1024)
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import DecodeTimeout, greedy_decode
+        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_decode
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
+        deadline = stop.start(t0).deadline
+        extras: dict[str, Any] = {"checkpoint": Path(self.checkpoint).name}
         try:
             with torch_threads(INFERENCE_THREADS):
-                seq = greedy_decode(net, [instance], deadline=stop.start(t0).deadline)[0]
+                if self.augment == 1:
+                    seq = greedy_decode(net, [instance], deadline=deadline)[0]
+                else:
+                    try:
+                        seqs = augmented_decode(net, instance, self.augment, deadline=deadline)
+                    except ValueError:  # a view ran into a dead end: the paper's rollout alone
+                        seqs = greedy_decode(net, [instance], deadline=deadline)
+                    totals = [evaluate(instance, s).total for s in seqs]
+                    seq = seqs[int(np.argmin(totals))]  # the first of equals: deterministic
+                    extras.update(augment=self.augment, identity_objective=totals[0])
         except DecodeTimeout as exc:
             return _decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
-                             extras=_extras(instance, self.checkpoint,
-                                            checkpoint=Path(self.checkpoint).name))
+                             extras=_extras(instance, self.checkpoint, **extras))
 
 
 @register

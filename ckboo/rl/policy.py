@@ -5,12 +5,13 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 from ckboo.instance import Instance
-from ckboo.rl.env import BatchEnv, stack_instances
+from ckboo.rl.env import BatchEnv, InstanceTensors, stack_instances
 from ckboo.rl.model import QNetwork
 
 
@@ -36,7 +37,14 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
             generator: torch.Generator | None = None, deadline: float | None = None
             ) -> list[list[int]]:
     """One trajectory per instance (same size); greedy when tau == 0, Boltzmann otherwise."""
-    env = BatchEnv(stack_instances(insts), reward_scale=net.cfg.reward_scale)
+    return rollout_tensors(net, stack_instances(insts), tau, generator, deadline)
+
+
+@torch.no_grad()
+def rollout_tensors(net: QNetwork, data: InstanceTensors, tau: float = 0.0,
+                    generator: torch.Generator | None = None, deadline: float | None = None
+                    ) -> list[list[int]]:
+    env = BatchEnv(data, reward_scale=net.cfg.reward_scale)
     bias = net.edge_bias(env.d)  # static per instance: computed once per rollout, not per step
     while not env.done:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -44,6 +52,51 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
         q = net(env.state(), bias)
         env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
     return [row.tolist() for row in env.sequence]
+
+
+def symmetry_maps(k: int) -> np.ndarray:
+    """(k, 3, 3) orthogonal maps: the identity, then fixed pseudo-random rotations, every second
+    one composed with a mirror (seed 0 of numpy's PCG64: the same maps on every machine)."""
+    rng = np.random.default_rng(0)
+    maps = [np.eye(3)]
+    while len(maps) < k:
+        q, r = np.linalg.qr(rng.standard_normal((3, 3)))
+        q = q * np.sign(np.diag(r))  # the Haar-uniform orthogonal matrix
+        if np.linalg.det(q) < 0:
+            q[:, 0] = -q[:, 0]
+        maps.append(q if len(maps) % 2 == 0 else q @ np.diag([1.0, 1.0, -1.0]))
+    return np.stack(maps[:k])
+
+
+def augmented(data: InstanceTensors, maps: np.ndarray) -> InstanceTensors:
+    """Each instance of the batch seen through each map (instance-major: row i * k + j is
+    instance i under map j). Only the coordinates the network reads (x, y, z about the
+    isocenter, in units of L) are mapped; every cost stays the instance's own. A rotation or a
+    mirror about the isocenter keeps every distance in mm and every angle between beams, so the
+    network sees a congruent copy of the node set, while each rollout is scored on the instance
+    itself. (The objective's distance unit L, the largest axis-aligned extent, is not
+    rotation-invariant, so the mapped copy is a view of the same problem rather than the
+    rotated instance's file.) The network reads x, y, z and is not invariant to them, so each
+    copy is a different greedy rollout: POMO's instance augmentation (Kwon et al. 2020)."""
+    k = int(maps.shape[0])
+    rep = {f: torch.repeat_interleave(getattr(data, f), k, dim=0)
+           for f in ("dist", "score", "spread", "cos", "node_feats", "home", "return_home",
+                     "cost_scale")}
+    feats = rep["node_feats"].clone()
+    q = torch.tensor(maps, dtype=feats.dtype).repeat(data.batch, 1, 1)  # (B k, 3, 3)
+    # coordinates are clipped at 10 L, far outside any node set: the map acts on the raw values
+    feats[..., :3] = torch.einsum("bij,bnj->bni", q, feats[..., :3])
+    rep["node_feats"] = feats
+    return replace(data, **rep)
+
+
+def augmented_decode(net: QNetwork, inst: Instance, k: int, deadline: float | None = None
+                     ) -> list[list[int]]:
+    """Greedy rollouts of ``k`` views of the instance (:func:`augmented` with
+    :func:`symmetry_maps`), in one batch; the identity comes first, its rollout is ``dqn``'s. A
+    forbidden-edge dead end in any view raises ValueError, as a single rollout does."""
+    return rollout_tensors(net, augmented(stack_instances([inst]), symmetry_maps(k)),
+                           deadline=deadline)
 
 
 def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,

@@ -53,10 +53,30 @@ def test_draw_rejects_bad_parameters():
         Draw(source="tps")
 
 
+def _same_up_to_the_last_bit(a, b, path="") -> None:
+    """Equal, except that floats may differ in their last bits: exp and log in numpy and in the
+    C library are dispatched per CPU (SIMD, FMA), and their last bit differs between machines.
+    On heavy-tails and foreign-planner the dose values of one x86 machine differed from the
+    committed ones by up to 6e-15 absolute (about 1 ulp). Everything else, integers and the
+    structure, must match exactly."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _same_up_to_the_last_bit(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same_up_to_the_last_bit(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-300), path
+    else:
+        assert a == b, path
+
+
 @pytest.mark.parametrize("family", sorted(FAMILIES))
 def test_committed_suite_is_what_the_generator_writes(family):
     files = sorted((GENERALIZATION_DIR / family).glob("*.json"))
     assert len(files) == 50
     for inst in held_out_instances(family, 3):
         committed = load_instance(GENERALIZATION_DIR / family / f"{inst.name}.json")
-        assert committed.content_hash == inst.content_hash
+        _same_up_to_the_last_bit(inst.to_dict(), committed.to_dict())

@@ -37,6 +37,19 @@ def test_search_and_polish_never_worse_than_their_starts(ckpt):
     assert again.sequence == search.sequence  # deterministic given the seed
 
 
+def test_augmented_dqn_is_the_best_of_its_copies_and_never_worse_than_dqn(ckpt):
+    inst = random_instance(6, GeneratorConfig(n_beam_nodes=60, n_beams=12))
+    one = make_solver("dqn", checkpoint=ckpt).solve(inst, seed=0)
+    aug = make_solver("dqn", checkpoint=ckpt, augment=8).solve(inst, seed=0)
+    assert aug.status == "feasible" and aug.breakdown == evaluate(inst, aug.sequence)
+    assert aug.extras["identity_objective"] == pytest.approx(one.objective, rel=1e-12)
+    assert aug.objective <= one.objective + 1e-12
+    again = make_solver("dqn", checkpoint=ckpt, augment=8).solve(inst, seed=3)
+    assert again.sequence == aug.sequence  # no randomness: the maps are fixed
+    with pytest.raises(ValueError, match="augment"):
+        make_solver("dqn", checkpoint=ckpt, augment=0)
+
+
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     from ckboo.rl.checkpoint import CheckpointError
 

@@ -14,7 +14,7 @@ from ckboo.paths import INSTANCES_DIR
 from ckboo.rl.domain import DomainRecorder, descriptor, outside
 from ckboo.rl.env import FEATURE_HIGH, FEATURE_LOW, BatchEnv, stack_instances, static_features
 from ckboo.rl.model import ModelConfig, QNetwork
-from ckboo.rl.policy import greedy_decode
+from ckboo.rl.policy import augmented, augmented_decode, greedy_decode, symmetry_maps
 
 
 def random_net(seed: int = 0) -> QNetwork:
@@ -61,6 +61,41 @@ def test_greedy_decision_is_exactly_invariant_to_translating_and_scaling_coordin
     net = random_net(4)
     seq = greedy_decode(net, [inst])[0]
     assert greedy_decode(net, [moved])[0] == seq and greedy_decode(net, [cm])[0] == seq
+
+
+def test_symmetry_maps_are_fixed_orthogonal_maps_with_the_identity_first():
+    maps = symmetry_maps(16)
+    assert maps.shape == (16, 3, 3) and np.array_equal(maps[0], np.eye(3))
+    for q in maps:
+        assert np.allclose(q @ q.T, np.eye(3), atol=1e-12)
+    dets = np.round(np.linalg.det(maps[1:]))
+    assert set(dets) == {-1.0, 1.0}  # rotations and mirrors
+    assert np.array_equal(symmetry_maps(16), maps) and np.array_equal(symmetry_maps(4), maps[:4])
+    assert len({q.tobytes() for q in maps}) == 16
+
+
+def test_an_augmented_copy_keeps_the_costs_and_maps_only_the_coordinates_seen():
+    """Copy j of the batch has the instance's own costs and every input but x, y, z unchanged;
+    its x, y, z are the instance's mapped about the isocenter (the map keeps the node set's
+    shape: distances in mm and beam angles), so its greedy rollout is one of the same problem."""
+    inst = random_instance(5, GeneratorConfig(n_beam_nodes=40, n_beams=10))
+    maps = symmetry_maps(4)
+    base = stack_instances([inst])
+    aug = augmented(base, maps)
+    assert aug.batch == 4
+    xyz = base.node_feats[0, :, :3].double().numpy()
+    for j, q in enumerate(maps):
+        for f in ("dist", "score", "spread", "cos", "home", "return_home", "cost_scale"):
+            assert torch.equal(getattr(aug, f)[j], getattr(base, f)[0]), f
+        assert torch.equal(aug.node_feats[j, :, 3:], base.node_feats[0, :, 3:])
+        assert np.allclose(aug.node_feats[j, :, :3].double().numpy(), xyz @ q.T, atol=1e-6)
+        mapped = xyz @ q.T  # congruent: the same pairwise distances
+        assert np.allclose(np.linalg.norm(mapped[:, None] - mapped[None], axis=2),
+                           np.linalg.norm(xyz[:, None] - xyz[None], axis=2), atol=1e-9)
+    net = random_net(2)
+    seqs = augmented_decode(net, inst, 4)
+    assert seqs[0] == greedy_decode(net, [inst])[0]  # the identity copy is dqn's rollout
+    assert len({tuple(s) for s in seqs}) > 1  # the copies are different rollouts
 
 
 @pytest.mark.parametrize("c", [0.1, 1.0, 10.0, 1000.0])
