@@ -65,3 +65,21 @@ def current_best_known(csv: Path) -> dict[str, float]:
         if f.is_file() and reevaluates(load_instance(f), r.sequence, r.objective):
             out[str(r.instance)] = float(r.objective)
     return out
+
+
+def table1_best_known(table1: Path, files: list[Path]) -> dict[str, float]:
+    """The best row of a compare.py ``table1.csv`` per instance file, among the rows that still
+    give their objective on the file (the reference where an instance has no best_known.csv, as
+    the patients do). The clinical reference plans every node, another problem: it is left out."""
+    if not table1.is_file():
+        return {}
+    df = pd.read_csv(table1, keep_default_na=False)
+    df = df[(df["method"] != "clinical") & (df["sequence"] != "")]
+    out = {}
+    for f in files:
+        inst = load_instance(f)
+        ok = [float(r.objective) for r in df[df["instance"] == inst.name].itertuples()
+              if reevaluates(inst, r.sequence, r.objective)]
+        if ok:
+            out[inst.name] = min(ok)
+    return out

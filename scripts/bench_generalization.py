@@ -19,8 +19,8 @@ heuristic. -> ``results/bench/k_sweep.csv``.
 family; dqn-search's rollout count k (1, 2, 4 or 8) is chosen on validation.
 -> ``results/bench/budget_0.2s.csv`` (``budget_<S>s.csv``).
 
-``augment``: greedy dqn over k symmetric copies of each instance (``dqn`` with ``augment=k``,
-POMO's instance augmentation) against the plain rollout and the heuristic. k is chosen on
+``augment``: greedy dqn over k views of each instance (``dqn`` with ``augment=k``, POMO's
+instance augmentation) against the plain rollout and the heuristic. k is chosen on
 validation among 1, 4, 8, 16, 32: the smallest whose mean gap to the best known is within 5 %
 (issue 12's target), else the best; every other set then runs at that k only (held out).
 -> ``results/bench/dqn_augment.csv``.
@@ -51,8 +51,8 @@ from ckboo.fingerprint import (
     current_best_known,
     fingerprint,
     instance_files,
-    reevaluates,
     relative,
+    table1_best_known,
 )
 from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
@@ -203,25 +203,6 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
     return b
 
 
-def patients_best_known(files: list[Path]) -> dict[str, float]:
-    """A patient has no best_known.csv: its best row of compare.py's ``results/table1.csv``
-    (every method, ILS and the exact search included), where the row is current for its file."""
-    t1 = RESULTS_DIR / "table1.csv"
-    if not t1.is_file():
-        return {}
-    from ckboo.instance import load_instance
-
-    df = pd.read_csv(t1, keep_default_na=False)
-    out = {}
-    for f in files:
-        inst = load_instance(f)
-        rows = df[(df["instance"] == inst.name) & (df["sequence"] != "")]
-        ok = [float(r.objective) for r in rows.itertuples() if reevaluates(inst, r.sequence, r.objective)]
-        if ok:
-            out[inst.name] = min(ok)
-    return out
-
-
 def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
     """k chosen on validation, then measured once on every held-out set."""
     def run_set(name: str, ks) -> pd.DataFrame:
@@ -230,7 +211,7 @@ def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
               for k in ks]
         df = solve(load_all(files), sp + [SolverSpec("heuristic")], workers, f"augment: {name}")
         df["k"] = [int(m[5:]) if m.startswith("dqn x") else 0 for m in df["method"]]
-        best = best_known_file(files) or patients_best_known(files)
+        best = best_known_file(files) or table1_best_known(RESULTS_DIR / "table1.csv", files)
         ref = df.groupby("instance")["objective"].min()
         df["ref"] = [min(ref[i], best.get(i, np.inf)) for i in df["instance"]]
         df["gap"] = df["objective"] / df["ref"] - 1.0

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from ckboo.atomic import write_text_atomic
 from ckboo.bounds import instance_bound
+from ckboo.fingerprint import table1_best_known
 from ckboo.instance import load_instance
 from ckboo.lp_bounds import pair_lp_bound, sdp_bound
 from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
@@ -38,10 +39,9 @@ def references() -> tuple[dict[str, float], dict[str, float]]:
     best, cpsat = {}, {}
     bk = pd.read_csv(INSTANCES_DIR / "validation" / "best_known.csv")
     best.update(zip(bk.instance, bk.objective, strict=True))
-    t1 = pd.read_csv(RESULTS_DIR / "table1.csv", keep_default_na=False, na_values=[""])
-    t1 = t1[(t1.method != "clinical") & t1.objective.notna()]
-    for name, g in t1.groupby("instance"):
-        best.setdefault(name, float(g.objective.min()))
+    patients = sorted((INSTANCES_DIR / "patients").glob("*.json"))
+    for name, value in table1_best_known(RESULTS_DIR / "table1.csv", patients).items():
+        best.setdefault(name, value)
     summary = RESULTS_DIR / "bench" / "bounds_summary.csv"
     if summary.exists():
         s = pd.read_csv(summary)

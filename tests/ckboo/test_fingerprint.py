@@ -56,3 +56,29 @@ def test_best_known_rows_count_only_for_the_files_they_were_made_on(tmp_path):
     known = current_best_known(tmp_path / "best_known.csv")
     assert list(known) == ["val-001"]
     assert current_best_known(tmp_path / "missing.csv") == {}
+
+
+def test_table1_best_known_takes_the_best_current_row_and_never_the_clinical_plan(tmp_path):
+    from ckboo.fingerprint import table1_best_known
+    from ckboo.generator import GeneratorConfig, random_instance
+    from ckboo.instance import save_instance
+    from ckboo.objective import evaluate
+
+    inst = random_instance(3, GeneratorConfig(n_beam_nodes=20, n_beams=5)).with_changes(name="p1")
+    f = save_instance(inst, tmp_path / "p1.json")
+    seqs = [[int(b) for b in inst.beam_nodes[i:i + 5]] for i in (0, 5, 10)]
+    (lo, lo_obj), (mid, mid_obj), (hi, hi_obj) = sorted(
+        ((s, evaluate(inst, s).total) for s in seqs), key=lambda p: p[1])
+
+    def text(seq):
+        return " ".join(map(str, seq))
+
+    rows = ["instance,method,objective,sequence",
+            f"p1,ils,{hi_obj!r},{text(hi)}",
+            f"p1,heuristic,{mid_obj!r},{text(mid)}",
+            f"p1,stale,{mid_obj - 1.0!r},{text(hi)}",  # made on another version of the file
+            f"p1,clinical,{lo_obj!r},{text(lo)}",  # valid, lowest, but another problem
+            "p1,failed,,"]
+    (tmp_path / "table1.csv").write_text("\n".join(rows) + "\n")
+    assert table1_best_known(tmp_path / "table1.csv", [f]) == {"p1": mid_obj}
+    assert table1_best_known(tmp_path / "missing.csv", [f]) == {}
