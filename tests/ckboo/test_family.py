@@ -54,10 +54,10 @@ def test_draw_rejects_bad_parameters():
 
 
 def _same_up_to_the_last_bit(a, b, path="") -> None:
-    """Equal, except that floats may differ in their last bits: exp and log in numpy and in the
-    C library are dispatched per CPU (SIMD, FMA), and their last bit differs between machines.
-    On heavy-tails and foreign-planner the dose values of one x86 machine differed from the
-    committed ones by up to 6e-15 absolute (about 1 ulp). Everything else, integers and the
+    """Equal, except that floats may differ in their last bits between machines (most likely
+    exp and log, which numpy and the C library dispatch per CPU: SIMD, FMA). On heavy-tails and
+    foreign-planner an AMD EPYC machine's dose values differed from the committed ones (made on
+    another machine) by up to 6e-15 absolute, about 1 ulp. Everything else, integers and the
     structure, must match exactly."""
     if isinstance(a, dict):
         assert a.keys() == b.keys(), path
