@@ -129,7 +129,7 @@ class DqnGreedy(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_decode
+        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_decode, objective_of
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
@@ -144,9 +144,9 @@ class DqnGreedy(_CheckpointSolver):
                         seqs = augmented_decode(net, instance, self.augment, deadline=deadline)
                     except ValueError:  # a view ran into a dead end: the paper's rollout alone
                         seqs = greedy_decode(net, [instance], deadline=deadline)
-                    totals = [evaluate(instance, s).total for s in seqs]
+                    totals = objective_of([instance] * len(seqs), seqs)
                     seq = seqs[int(np.argmin(totals))]  # the first of equals: deterministic
-                    extras.update(augment=self.augment, identity_objective=totals[0])
+                    extras.update(augment=self.augment, identity_objective=float(totals[0]))
         except DecodeTimeout as exc:
             return _decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end

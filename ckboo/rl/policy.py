@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import defaultdict
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import torch
@@ -79,9 +79,8 @@ def augmented(data: InstanceTensors, maps: np.ndarray) -> InstanceTensors:
     rotated instance's file.) The network reads x, y, z and is not invariant to them, so each
     copy is a different greedy rollout: POMO's instance augmentation (Kwon et al. 2020)."""
     k = int(maps.shape[0])
-    rep = {f: torch.repeat_interleave(getattr(data, f), k, dim=0)
-           for f in ("dist", "score", "spread", "cos", "node_feats", "home", "return_home",
-                     "cost_scale")}
+    rep = {f.name: torch.repeat_interleave(getattr(data, f.name), k, dim=0)
+           for f in fields(data) if isinstance(getattr(data, f.name), torch.Tensor)}
     feats = rep["node_feats"].clone()
     q = torch.tensor(maps, dtype=feats.dtype).repeat(data.batch, 1, 1)  # (B k, 3, 3)
     # coordinates are clipped at 10 L, far outside any node set: the map acts on the raw values
