@@ -16,6 +16,9 @@ variables against the warm start. Later events are CP-SAT's own, on that reduced
 
     python scripts/bench_bounds.py --patients-limit 600 --validation 10 --validation-limit 60 \
         --workers 2 --threads 1
+
+``--instances patient1`` reruns those instances only and replaces their rows in both CSVs,
+keeping the others' (``ckboo.bench_io``).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from ckboo.atomic import write_text_atomic  # noqa: E402
+from ckboo.bench_io import merge_groups  # noqa: E402
 from ckboo.executors import make_executor  # noqa: E402
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
 from ckboo.instance import load_instance  # noqa: E402
@@ -94,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="jobs at once (local processes)")
     ap.add_argument("--threads", type=int, default=None, help="threads per job")
     ap.add_argument("--plot-only", action="store_true", help="redraw bounds.png from the CSVs")
+    ap.add_argument("--instances", default=None,
+                    help="only these (NAME,...); their rows replace those in the CSVs")
     a = ap.parse_args(argv)
     if a.plot_only:
         plot(pd.read_csv(a.out / "bounds.csv"), pd.read_csv(a.out / "bounds_summary.csv"),
@@ -102,6 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     groups = [(sorted((INSTANCES_DIR / "patients").glob("*.json")), a.patients_limit),
               (sorted((INSTANCES_DIR / "validation").glob("val-*.json"))[: a.validation],
                a.validation_limit)]
+    only = None if a.instances is None else [x for x in a.instances.split(",") if x]
+    if only is not None:
+        known = {p.stem for paths, _ in groups for p in paths}
+        if not only or set(only) - known:
+            ap.error(f"--instances: unknown {sorted(set(only) - known)}; known: {sorted(known)}")
+        groups = [([p for p in paths if p.stem in only], limit) for paths, limit in groups]
     store = JobStore(a.out / "bounds")
     rows, final = [], []
     for paths, limit in groups:
@@ -120,7 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                           "objective": sol.objective, "bound": sol.extras.get("bound", math.nan),
                           "gap": sol.extras.get("gap", math.nan), "status": sol.status})
     df = pd.DataFrame(rows)
-    write_text_atomic(a.out / "bounds.csv", df.to_csv(index=False, float_format="%.6g"))
+    if only is None:
+        write_text_atomic(a.out / "bounds.csv", df.to_csv(index=False, float_format="%.6g"))
+    else:
+        df = merge_groups(a.out / "bounds.csv", df, "instance", "%.6g")
     summary = []
     for r in final:
         ev = df[df["instance"] == r["instance"]]
@@ -128,7 +143,10 @@ def main(argv: list[str] | None = None) -> int:
               else math.nan for c in CHECKPOINTS_S if c <= r["time_limit_s"]}
         summary.append({**r, **at})
     sm = pd.DataFrame(summary)
-    write_text_atomic(a.out / "bounds_summary.csv", sm.to_csv(index=False, float_format="%.6g"))
+    if only is None:
+        write_text_atomic(a.out / "bounds_summary.csv", sm.to_csv(index=False, float_format="%.6g"))
+    else:
+        sm = merge_groups(a.out / "bounds_summary.csv", sm, "instance", "%.6g")
     plot(df, sm, a.out / "bounds.png")
     print(sm.to_string(index=False))
     return 0

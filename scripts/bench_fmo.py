@@ -7,6 +7,9 @@ system stays sparse), and L-BFGS-B's objective lies within 0.1 % of Clarabel's o
 
     python scripts/bench_fmo.py                 # results/bench/fmo.csv
     python scripts/bench_fmo.py --methods ils,heuristic --patients patient1
+
+A run on some patients replaces their rows and keeps the others' (``ckboo.bench_io``); each
+row names the machine that timed it.
 """
 
 from __future__ import annotations
@@ -18,10 +21,11 @@ from dataclasses import replace
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import merge_groups
 from ckboo.paths import RESULTS_DIR
 from ckboo.planning.fmo import FluenceOptimizer, default_protocol
 from ckboo.planning.patients import PATIENTS, load_patient
+from ckboo.report.report import cpu_model
 
 OUT = RESULTS_DIR / "bench" / "fmo.csv"
 
@@ -55,9 +59,8 @@ def main(argv: list[str] | None = None) -> int:
                      "lbfgs_s": tl, "clarabel_s": tc, "time_ratio": tc / tl,
                      "lbfgs_objective": ol, "clarabel_objective": oc,
                      "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
-                     "lbfgs_status": sl, "clarabel_status": sc})
-    df = pd.DataFrame(rows)
-    write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
+                     "lbfgs_status": sl, "clarabel_status": sc, "cpu": cpu_model()})
+    df = merge_groups(OUT, pd.DataFrame(rows), "patient", "%.6g")
     print(df.to_string(index=False))
     print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x; "
           f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {OUT}")

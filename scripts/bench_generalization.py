@@ -30,7 +30,10 @@ one busy-loop process beside it, at the solver's one thread and at torch's defau
 -> ``results/bench/dqn_threads.csv``.
 
 Jobs go through the one runner with a job store under ``results/bench/generalization/jobs``
-(not in git), so a rerun computes only what changed.
+(not in git), so a rerun computes only what changed. ``--sets a,b`` reruns the families and
+augment parts on those sets only and replaces their rows in the CSVs, keeping every other set's
+(``ckboo.bench_io``; augment still runs validation, where k is chosen): what a changed patient
+needs, without hours of unchanged sets.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ import pandas as pd
 
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import merge_groups
 from ckboo.executors import make_executor
 from ckboo.fingerprint import (
     current_best_known,
@@ -99,9 +103,12 @@ def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc:
     return pd.DataFrame(rows)
 
 
-def families_part(ckpt: str, workers: int, methods=METHODS) -> pd.DataFrame | None:
+def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | None = None
+                  ) -> pd.DataFrame | None:
     out = []
     for name, where in sets().items():
+        if only is not None and name not in only:
+            continue
         files = instance_files(where)
         df = solve(load_all(files), specs(ckpt, methods=methods), workers, name)
         if tuple(methods) != METHODS:  # a partial run fills the job store only
@@ -125,7 +132,10 @@ def families_part(ckpt: str, workers: int, methods=METHODS) -> pd.DataFrame | No
         print(f"{name:<16} " + "  ".join(
             f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in METHODS))
     g = pd.DataFrame(out)
-    write_text_atomic(BENCH / "generalization.csv", g.to_csv(index=False, float_format="%.6g"))
+    if only is None:
+        write_text_atomic(BENCH / "generalization.csv", g.to_csv(index=False, float_format="%.6g"))
+    else:
+        g = merge_groups(BENCH / "generalization.csv", g, "set", "%.6g")
     plot(g, BENCH / "generalization.png")
     return g
 
@@ -203,7 +213,7 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
     return b
 
 
-def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
+def augment_part(ckpt: str, workers: int, only: list[str] | None = None) -> pd.DataFrame:
     """k chosen on validation, then measured once on every held-out set."""
     def run_set(name: str, ks) -> pd.DataFrame:
         files = instance_files(sets()[name])
@@ -225,6 +235,8 @@ def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
           + f" -> k = {k_best}")
     rows = []
     for name in sets():
+        if only is not None and name not in only and name != "validation":
+            continue
         df = val if name == "validation" else run_set(name, sorted({1, k_best}))
         heur = df[df["method"] == "heuristic"].set_index("instance")["objective"]
         for k in (AUGMENT_K if name == "validation" else sorted({1, k_best})):
@@ -240,8 +252,18 @@ def augment_part(ckpt: str, workers: int) -> pd.DataFrame:
             f"k={r['k']}: {r['mean']:.4f} ({r['gap_pct']:.2f} %)" for r in rows if r["set"] == name)
             + f"  heuristic {heur.mean():.4f}")
     out = pd.DataFrame(rows)
-    write_text_atomic(BENCH / "dqn_augment.csv", out.to_csv(index=False, float_format="%.6g"))
-    return out
+    path = BENCH / "dqn_augment.csv"
+    if only is None:
+        write_text_atomic(path, out.to_csv(index=False, float_format="%.6g"))
+        return out
+    if "validation" not in only:  # validation only chose k here: its rows stay as they were
+        old = pd.read_csv(path) if path.exists() else pd.DataFrame(columns=["k", "chosen"])
+        was = sorted(old.loc[old["chosen"].astype(str) == "True", "k"].unique())
+        if was != [k_best]:
+            raise SystemExit(f"{path}: validation now chooses k = {k_best}, the file's rows were "
+                             f"measured at k = {was}; rerun every set (no --sets)")
+        out = out[out["set"] != "validation"]
+    return merge_groups(path, out, "set", "%.6g")
 
 
 def threads_part(ckpt: str) -> pd.DataFrame:
@@ -292,7 +314,16 @@ def main() -> None:
                    help="budget part: the total wall-clock budget of both solvers (seconds)")
     p.add_argument("--methods", default=",".join(METHODS),
                    help="families part only: run a subset (fills the job store, writes no table)")
+    p.add_argument("--sets", default=None,
+                   help="families and augment parts: only these sets (NAME,...); their rows "
+                        "replace those in the CSVs, the other sets' stay")
     a = p.parse_args()
+    only = None
+    if a.sets is not None:
+        only = [x for x in a.sets.split(",") if x]
+        bad = sorted(set(only) - set(sets()))
+        if bad or not only:
+            p.error(f"--sets: unknown set(s) {bad}; known: {', '.join(sets())}")
     parts = [x.strip() for x in a.parts.split(",") if x.strip()]
     unknown = set(parts) - {"families", "ksweep", "budget", "augment", "threads"}
     if unknown:
@@ -304,13 +335,13 @@ def main() -> None:
     if "threads" in parts:
         threads_part(a.checkpoint)
     if "families" in parts:
-        families_part(a.checkpoint, a.workers, tuple(m for m in a.methods.split(",") if m))
+        families_part(a.checkpoint, a.workers, tuple(m for m in a.methods.split(",") if m), only)
     if "ksweep" in parts:
         ksweep_part(a.checkpoint, a.workers)
     if "budget" in parts:
         budget_part(a.checkpoint, a.budget_s)
     if "augment" in parts:
-        augment_part(a.checkpoint, a.workers)
+        augment_part(a.checkpoint, a.workers, only)
 
 
 if __name__ == "__main__":

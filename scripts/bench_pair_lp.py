@@ -6,6 +6,7 @@ gap <= 8 % on 10 validation instances at 600 s; the default (seconds) <= 12 % on
 
     python scripts/bench_pair_lp.py                       # results/bench/pair_lp.csv
     python scripts/bench_pair_lp.py --validation 3 --validation-triangle-rounds 40
+    python scripts/bench_pair_lp.py --instances patient1   # its rows replaced, the others kept
 
 Per instance: the best known objective (instances/validation/best_known.csv, the patients'
 best row of results/table1.csv), the solver-free bound (QCR), CP-SAT's bound after 600 s where
@@ -23,6 +24,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import merge_groups
 from ckboo.bounds import instance_bound
 from ckboo.fingerprint import table1_best_known
 from ckboo.instance import load_instance
@@ -111,12 +113,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--validation-triangle-rounds", type=int, default=0)
     ap.add_argument("--sdp", default="patient1,patient2,patient3",
                     help="instances that also get the Shor SDP bound (minutes each); '' for none")
+    ap.add_argument("--instances", default=None,
+                    help="only these (NAME,...); their rows replace those in the CSVs")
     a = ap.parse_args(argv)
     best, cpsat = references()
     items = [(f"patient{k}", INSTANCES_DIR / "patients" / f"patient{k}.json", a.triangle_rounds)
              for k in (1, 2, 3)]
     items += [(f"val-{k:03d}", INSTANCES_DIR / "validation" / f"val-{k:03d}.json",
                a.validation_triangle_rounds) for k in range(a.validation)]
+    only = None if a.instances is None else [x for x in a.instances.split(",") if x]
+    if only is not None:
+        known = [name for name, _, _ in items]
+        if not only or set(only) - set(known):
+            ap.error(f"--instances: unknown {sorted(set(only) - set(known))}; known: {known}")
+        items = [it for it in items if it[0] in only]
     rows, profile = [], []
     for name, path, rounds in tqdm(items, desc="pair LP bounds", unit="instance"):
         inst = load_instance(path)
@@ -148,10 +158,16 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"gap_{col}"] = (ref - row[col]) / ref
         rows.append(row)
     df = pd.DataFrame(rows)
-    write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
+    if only is None:
+        write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
+    else:
+        df = merge_groups(OUT, df, "instance", "%.6g")
     if profile:
         prof = pd.DataFrame(profile)
-        write_text_atomic(PROFILE, prof.to_csv(index=False, float_format="%.6g"))
+        if only is None:
+            write_text_atomic(PROFILE, prof.to_csv(index=False, float_format="%.6g"))
+        else:
+            prof = merge_groups(PROFILE, prof, "instance", "%.6g")
         plot(df, prof)
     write_text_atomic(OUT.with_suffix(".md"), markdown(df))
     pd.set_option("display.width", 200)

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import merge_groups
 from ckboo.paths import RESULTS_DIR
 from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
 from ckboo.planning.dvh import oar_metrics, target_metrics
@@ -86,8 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"patient": name, "method": a.method, "structure": key[0],
                          "metric": key[1], "two_resolution": shipped[key], "full_3mm": v,
                          "difference": shipped[key] - v})
-    df = pd.DataFrame(rows)
-    write_text_atomic(OUT, df.to_csv(index=False, float_format="%.5g"))
+    df = merge_groups(OUT, pd.DataFrame(rows), "patient", "%.5g")  # others' rows kept
     df["abs"] = df["difference"].abs()
     print(df.sort_values("abs", ascending=False).head(15).to_string(index=False))
     print(f"wrote {OUT}")

@@ -2,7 +2,7 @@
 
 | name     | tumour                                               | PTV    | beam nodes | Rx    |
 |----------|------------------------------------------------------|-------:|-----------:|------:|
-| patient1 | right lung, peripheral: the PTV abuts the chest wall | 34 cc  | 100        | 60 Gy |
+| patient1 | right lung, peripheral: the PTV touches the ribs | 34 cc  | 100        | 60 Gy |
 | patient2 | left lung, large                                     | 82 cc  | 91         | 60 Gy |
 | patient3 | right lung, central: PTV within 1 cm of heart and bronchus | 34 cc | 104   | 50 Gy |
 
@@ -64,7 +64,7 @@ class PatientCase:
 
 PATIENTS: dict[str, PatientCase] = {
     "patient1": PatientCase(
-        PhantomSpec(name="patient1", tumor_center=(-127.0, 10.0, 20.0), tumor_radius_mm=15.0,
+        PhantomSpec(name="patient1", tumor_center=(-130.0, 10.0, 20.0), tumor_radius_mm=15.0,
                     prescription_gy=60.0),
         n_beams_nodes=100, node_phase=0.0),
     "patient2": PatientCase(

@@ -265,6 +265,50 @@ def table2_md(t2: pd.DataFrame, instance: str, methods: Sequence[str]) -> list[s
     return [f"Paper values from its {src} (real CT patient; ours: phantom)."] + [""] + _table(header, rows)
 
 
+OPTIMIZING_ROLES = ("exact", "learned", "heuristic")
+
+
+def differences_md(df: pd.DataFrame, t2: pd.DataFrame, checks: pd.DataFrame | None,
+                   instance: str) -> str:
+    """Whether the patient tells the methods apart (issue 15's test of a benchmark patient): how
+    close the best plan comes to an organ's limit, how far the optimized methods' organ Dmax lie
+    apart, and where random's plan stands. Empty when the run has no Table 2 for it."""
+    sub = t2[(t2["instance"] == instance) & (t2["metric"] == "Dmax")
+             & t2["structure"].isin(OAR_ORDER)]
+    rows = _rows(df, instance)
+    roles = {m: _solver_attr(m, "role") for m in rows["method"]}
+    opt = rows[rows["method"].map(roles).isin(OPTIMIZING_ROLES) & rows["objective"].notna()]
+    if not len(sub) or not len(opt):
+        return ""
+    best = opt.sort_values("objective", kind="stable").iloc[0]
+    parts = []
+    if checks is not None and len(checks):
+        c = checks[(checks["instance"] == instance) & (checks["method"] == best["method"])
+                   & checks["constraint"].str.contains("<=")
+                   & ~checks["constraint"].str.startswith("Target")]
+        if len(c):
+            top = c.assign(r=c["value"] / c["limit"]).sort_values("r", kind="stable").iloc[-1]
+            parts.append(f"the best plan ({best['method']}, objective {best['objective']:.3f}) "
+                         f"comes closest to {top['constraint']}: {top['value']:.2f}, "
+                         f"{top['r']:.2f} of the limit")
+    dmax = sub[sub["method"].isin(opt["method"])].pivot_table(
+        index="structure", columns="method", values="value")
+    spread = (dmax.max(axis=1) - dmax.min(axis=1)).sort_values(kind="stable")
+    organ = spread.index[-1]
+    lo, hi = dmax.loc[organ].idxmin(), dmax.loc[organ].idxmax()
+    parts.append(f"the optimized methods' {organ} Dmax ranges from {dmax.loc[organ, lo]:.2f} Gy "
+                 f"({lo}) to {dmax.loc[organ, hi]:.2f} Gy ({hi}), {spread.iloc[-1]:.2f} Gy apart "
+                 "(the largest OAR Dmax difference)")
+    for base in rows[rows["method"].map(roles) == "baseline"]["method"]:
+        b = sub[sub["method"] == base].set_index("structure")["value"]
+        above = [o for o in dmax.index if o in b.index and b[o] > dmax.loc[o].max()]
+        parts.append(f"{base}'s OAR Dmax lies above every optimized plan's in {len(above)} of "
+                     f"{len(dmax.index)} organs" + (f" ({', '.join(f'{o} {b[o]:.1f} Gy' for o in above)})"
+                                                      if above else ""))
+    text = "; ".join(parts) + "."
+    return text[0].upper() + text[1:]
+
+
 def paragraph(df: pd.DataFrame, checks: pd.DataFrame | None, instance: str) -> str:
     """A generated summary of one patient: reductions, objective vs exact, the clinical check."""
     parts = []
@@ -436,6 +480,13 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         for inst in instances:
             if len(t2[t2["instance"] == inst]):
                 L += [f"### {inst}", ""] + table2_md(t2, inst, methods) + [""]
+        L += ["### Where the methods differ", "",
+              "Per patient, from Table 2 and the clinical check: the best plan's organ constraint "
+              "closest to its limit, the largest difference in an organ's Dmax between the "
+              "optimized methods (roles exact, learned, heuristic), and the baseline's plan "
+              "against them.", ""]
+        L += [f"- **{inst}.** {d}" for inst in instances if (d := differences_md(df, t2, checks, inst))]
+        L += [""]
     L += ["## Figures", ""]
     for title, files in figures.items():
         if files:

@@ -71,13 +71,13 @@ def test_the_body_is_full_length_and_the_scan_is_the_thorax(phantoms):
 
 
 def test_hard_anatomies(phantoms):
-    """patient1's PTV abuts the ribs; patient3's lies within 1 cm of the heart; patient2's is
-    large (60-100 cc)."""
+    """patient1's PTV touches the ribs (as the paper's chest-wall tumours do); patient3's lies
+    within 1 cm of the heart; patient2's is large (60-100 cc)."""
     def gap(ph, organ):
         dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
         return float(dist[ph.masks[organ]].min())
 
-    assert gap(phantoms["patient1"], "Ribs") <= phantoms["patient1"].spacing  # one voxel
+    assert gap(phantoms["patient1"], "Ribs") == 0.0  # PTV and ribs share voxels
     assert gap(phantoms["patient3"], "Heart") <= 10.0
     assert 60.0 <= phantoms["patient2"].volume_cc("Target") <= 100.0
 

@@ -182,3 +182,25 @@ def test_bound_origin_names_the_relaxation_or_the_search():
     assert report.bound_origin(df(10.6, sdp), "p", "cpsat").startswith("cpsat (its own search")
     assert report.bound_origin(df(10.6, {}), "p", "cpsat") == "cpsat"
     assert report.bound_origin(df(10.6, sdp), "p", "pair-lp") == "pair-lp"
+
+
+def test_differences_name_the_closest_limit_the_largest_spread_and_the_baseline():
+    df = pd.DataFrame({"instance": "p", "method": ["ils", "heuristic", "random", "clinical"],
+                       "objective": [10.0, 11.0, 18.0, math.nan]})
+    dmax = {"ils": {"Ribs": 60.0, "Heart": 1.0}, "heuristic": {"Ribs": 66.0, "Heart": 2.0},
+            "random": {"Ribs": 70.0, "Heart": 1.5}, "clinical": {"Ribs": 99.0, "Heart": 99.0}}
+    t2 = pd.DataFrame([{"instance": "p", "method": m, "structure": s, "metric": "Dmax", "value": v}
+                       for m, d in dmax.items() for s, v in d.items()])
+    checks = pd.DataFrame(
+        [{"instance": "p", "method": "ils", "constraint": c, "limit": lim, "value": v}
+         for c, lim, v in [("Ribs Dmax <= 43 Gy", 43.0, 60.0), ("Heart Dmax <= 38 Gy", 38.0, 1.0),
+                           ("Target D95 >= 100% Rx", 60.0, 90.0),
+                           ("Target Dmax <= 167% Rx", 100.0, 99.0)]])
+    text = report.differences_md(df, t2, checks, "p")
+    # the best plan is ils (lowest objective); target constraints are not an organ's limit
+    assert text.startswith("The best plan (ils, objective 10.000) comes closest to Ribs Dmax <= 43 Gy")
+    assert "1.40 of the limit" in text
+    # clinical (a reference) and random (a baseline) are not among the optimized methods
+    assert "Ribs Dmax ranges from 60.00 Gy (ils) to 66.00 Gy (heuristic), 6.00 Gy apart" in text
+    assert "random's OAR Dmax lies above every optimized plan's in 1 of 2 organs (Ribs 70.0 Gy)" in text
+    assert report.differences_md(df, t2.iloc[:0], checks, "p") == ""

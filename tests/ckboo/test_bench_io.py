@@ -1,0 +1,35 @@
+import pandas as pd
+import pytest
+
+from ckboo.bench_io import merge_groups
+
+
+def test_merge_replaces_the_rerun_groups_and_keeps_the_others(tmp_path):
+    path = tmp_path / "fmo.csv"
+    old = pd.DataFrame({"patient": ["p1", "p1", "p2", "p3"], "method": ["a", "b", "a", "a"],
+                        "seconds": [1.0, 2.0, 3.0, 4.0]})
+    merge_groups(path, old, "patient", "%.6g")
+    new = pd.DataFrame({"patient": ["p2", "p4"], "method": ["a", "a"], "seconds": [30.0, 5.0],
+                        "cpu": ["AMD", "AMD"]})
+    out = merge_groups(path, new, "patient", "%.6g")
+    back = pd.read_csv(path)
+    assert back["patient"].tolist() == ["p1", "p1", "p2", "p3", "p4"]  # p2 in place, p4 added
+    assert back["seconds"].tolist() == [1.0, 2.0, 30.0, 4.0, 5.0]
+    assert back["cpu"].fillna("").tolist() == ["", "", "AMD", "", "AMD"]  # old rows: no machine
+    assert list(out.columns) == ["patient", "method", "seconds", "cpu"]
+
+
+def test_merge_keeps_empty_numeric_cells_numeric(tmp_path):
+    path = tmp_path / "b.csv"
+    path.write_text("instance,gap,bound\na,0.1,\nb,0.2,3.0\n")
+    out = merge_groups(path, pd.DataFrame({"instance": ["b"], "gap": [0.3], "bound": [4.0]}),
+                       "instance", "%.6g")
+    assert out["gap"].tolist() == [0.1, 0.3] and out["bound"].dtype.kind == "f"
+    assert f"{out['gap'].iloc[-1]:.1f}" == "0.3"  # what a plot's title formats
+
+
+def test_merge_names_the_file_when_the_key_is_missing(tmp_path):
+    path = tmp_path / "x.csv"
+    path.write_text("instance,value\na,1\n")
+    with pytest.raises(ValueError, match=r"x\.csv: no column 'patient'"):
+        merge_groups(path, pd.DataFrame({"patient": ["p"], "value": [2]}), "patient", "%g")
