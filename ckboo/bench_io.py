@@ -37,3 +37,15 @@ def merge_groups(path: Path, new: pd.DataFrame, key: str, float_format: str) -> 
         out = new.reset_index(drop=True)
     write_text_atomic(path, out.to_csv(index=False, float_format=float_format))
     return out
+
+
+def chosen_groups(arg: str | None, known: list[str], flag: str) -> list[str] | None:
+    """The groups a ``--sets`` / ``--instances`` argument names (None: all of them), or a
+    ValueError naming the flag, the unknown names and the known ones."""
+    if arg is None:
+        return None
+    names = [x for x in arg.split(",") if x]
+    unknown = sorted(set(names) - set(known))
+    if unknown or not names:
+        raise ValueError(f"{flag}: unknown {unknown or 'empty list'}; known: {', '.join(known)}")
+    return names

@@ -35,7 +35,7 @@ import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from ckboo.atomic import write_text_atomic  # noqa: E402
-from ckboo.bench_io import merge_groups  # noqa: E402
+from ckboo.bench_io import chosen_groups, merge_groups  # noqa: E402
 from ckboo.executors import make_executor  # noqa: E402
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
 from ckboo.instance import load_instance  # noqa: E402
@@ -108,11 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     groups = [(sorted((INSTANCES_DIR / "patients").glob("*.json")), a.patients_limit),
               (sorted((INSTANCES_DIR / "validation").glob("val-*.json"))[: a.validation],
                a.validation_limit)]
-    only = None if a.instances is None else [x for x in a.instances.split(",") if x]
+    try:
+        only = chosen_groups(a.instances, [p.stem for paths, _ in groups for p in paths], "--instances")
+    except ValueError as exc:
+        ap.error(str(exc))
     if only is not None:
-        known = {p.stem for paths, _ in groups for p in paths}
-        if not only or set(only) - known:
-            ap.error(f"--instances: unknown {sorted(set(only) - known)}; known: {sorted(known)}")
         groups = [([p for p in paths if p.stem in only], limit) for paths, limit in groups]
     store = JobStore(a.out / "bounds")
     rows, final = [], []

@@ -49,7 +49,7 @@ import pandas as pd
 
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
-from ckboo.bench_io import merge_groups
+from ckboo.bench_io import chosen_groups, merge_groups
 from ckboo.executors import make_executor
 from ckboo.fingerprint import (
     current_best_known,
@@ -318,12 +318,10 @@ def main() -> None:
                    help="families and augment parts: only these sets (NAME,...); their rows "
                         "replace those in the CSVs, the other sets' stay")
     a = p.parse_args()
-    only = None
-    if a.sets is not None:
-        only = [x for x in a.sets.split(",") if x]
-        bad = sorted(set(only) - set(sets()))
-        if bad or not only:
-            p.error(f"--sets: unknown set(s) {bad}; known: {', '.join(sets())}")
+    try:
+        only = chosen_groups(a.sets, list(sets()), "--sets")
+    except ValueError as exc:
+        p.error(str(exc))
     parts = [x.strip() for x in a.parts.split(",") if x.strip()]
     unknown = set(parts) - {"families", "ksweep", "budget", "augment", "threads"}
     if unknown:

@@ -24,7 +24,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from ckboo.atomic import write_text_atomic
-from ckboo.bench_io import merge_groups
+from ckboo.bench_io import chosen_groups, merge_groups
 from ckboo.bounds import instance_bound
 from ckboo.fingerprint import table1_best_known
 from ckboo.instance import load_instance
@@ -121,11 +121,11 @@ def main(argv: list[str] | None = None) -> int:
              for k in (1, 2, 3)]
     items += [(f"val-{k:03d}", INSTANCES_DIR / "validation" / f"val-{k:03d}.json",
                a.validation_triangle_rounds) for k in range(a.validation)]
-    only = None if a.instances is None else [x for x in a.instances.split(",") if x]
+    try:
+        only = chosen_groups(a.instances, [name for name, _, _ in items], "--instances")
+    except ValueError as exc:
+        ap.error(str(exc))
     if only is not None:
-        known = [name for name, _, _ in items]
-        if not only or set(only) - set(known):
-            ap.error(f"--instances: unknown {sorted(set(only) - set(known))}; known: {known}")
         items = [it for it in items if it[0] in only]
     rows, profile = [], []
     for name, path, rounds in tqdm(items, desc="pair LP bounds", unit="instance"):

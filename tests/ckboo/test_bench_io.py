@@ -1,7 +1,7 @@
 import pandas as pd
 import pytest
 
-from ckboo.bench_io import merge_groups
+from ckboo.bench_io import chosen_groups, merge_groups
 
 
 def test_merge_replaces_the_rerun_groups_and_keeps_the_others(tmp_path):
@@ -33,3 +33,12 @@ def test_merge_names_the_file_when_the_key_is_missing(tmp_path):
     path.write_text("instance,value\na,1\n")
     with pytest.raises(ValueError, match=r"x\.csv: no column 'patient'"):
         merge_groups(path, pd.DataFrame({"patient": ["p"], "value": [2]}), "patient", "%g")
+
+
+def test_chosen_groups_names_what_is_unknown():
+    assert chosen_groups(None, ["a", "b"], "--sets") is None
+    assert chosen_groups("b,a", ["a", "b"], "--sets") == ["b", "a"]
+    with pytest.raises(ValueError, match=r"--instances: unknown \['x'\]; known: a, b"):
+        chosen_groups("a,x", ["a", "b"], "--instances")
+    with pytest.raises(ValueError, match="--sets: unknown empty list"):
+        chosen_groups(",", ["a"], "--sets")
