@@ -15,14 +15,16 @@ import pandas as pd
 from ckboo.atomic import write_text_atomic
 
 
-def merge_groups(path: Path, new: pd.DataFrame, key: str, float_format: str) -> pd.DataFrame:
+def merge_groups(path: Path, new: pd.DataFrame, key: str, float_format: str,
+                 keep_others: bool = True) -> pd.DataFrame:
     """Write ``new`` to ``path`` in place of the rows whose ``key`` it holds; the file's other
-    rows stay, in their order, before the new groups that were not there. Returns what was
+    rows stay, in their order, before the new groups that were not there. With
+    ``keep_others=False`` (a run over every group) ``new`` is the whole file. Returns what was
     written."""
     path = Path(path)
     if key not in new.columns:
         raise ValueError(f"{path}: new rows have no column {key!r}")
-    if path.exists():
+    if keep_others and path.exists():
         old = pd.read_csv(path)  # empty cells are NaN, so numeric columns stay numeric
         if key not in old.columns:
             raise ValueError(f"{path}: no column {key!r} to merge on; columns: {list(old.columns)}")

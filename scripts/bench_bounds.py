@@ -34,7 +34,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from ckboo.atomic import write_text_atomic  # noqa: E402
 from ckboo.bench_io import chosen_groups, merge_groups  # noqa: E402
 from ckboo.executors import make_executor  # noqa: E402
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
@@ -132,10 +131,7 @@ def main(argv: list[str] | None = None) -> int:
                           "objective": sol.objective, "bound": sol.extras.get("bound", math.nan),
                           "gap": sol.extras.get("gap", math.nan), "status": sol.status})
     df = pd.DataFrame(rows)
-    if only is None:
-        write_text_atomic(a.out / "bounds.csv", df.to_csv(index=False, float_format="%.6g"))
-    else:
-        df = merge_groups(a.out / "bounds.csv", df, "instance", "%.6g")
+    df = merge_groups(a.out / "bounds.csv", df, "instance", "%.6g", keep_others=only is not None)
     summary = []
     for r in final:
         ev = df[df["instance"] == r["instance"]]
@@ -143,10 +139,8 @@ def main(argv: list[str] | None = None) -> int:
               else math.nan for c in CHECKPOINTS_S if c <= r["time_limit_s"]}
         summary.append({**r, **at})
     sm = pd.DataFrame(summary)
-    if only is None:
-        write_text_atomic(a.out / "bounds_summary.csv", sm.to_csv(index=False, float_format="%.6g"))
-    else:
-        sm = merge_groups(a.out / "bounds_summary.csv", sm, "instance", "%.6g")
+    sm = merge_groups(a.out / "bounds_summary.csv", sm, "instance", "%.6g",
+                      keep_others=only is not None)
     plot(df, sm, a.out / "bounds.png")
     print(sm.to_string(index=False))
     return 0

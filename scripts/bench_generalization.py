@@ -132,10 +132,7 @@ def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | No
         print(f"{name:<16} " + "  ".join(
             f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in METHODS))
     g = pd.DataFrame(out)
-    if only is None:
-        write_text_atomic(BENCH / "generalization.csv", g.to_csv(index=False, float_format="%.6g"))
-    else:
-        g = merge_groups(BENCH / "generalization.csv", g, "set", "%.6g")
+    g = merge_groups(BENCH / "generalization.csv", g, "set", "%.6g", keep_others=only is not None)
     plot(g, BENCH / "generalization.png")
     return g
 
@@ -253,17 +250,14 @@ def augment_part(ckpt: str, workers: int, only: list[str] | None = None) -> pd.D
             + f"  heuristic {heur.mean():.4f}")
     out = pd.DataFrame(rows)
     path = BENCH / "dqn_augment.csv"
-    if only is None:
-        write_text_atomic(path, out.to_csv(index=False, float_format="%.6g"))
-        return out
-    if "validation" not in only:  # validation only chose k here: its rows stay as they were
+    if only is not None and "validation" not in only:  # validation only chose k: its rows stay
         old = pd.read_csv(path) if path.exists() else pd.DataFrame(columns=["k", "chosen"])
         was = sorted(old.loc[old["chosen"].astype(str) == "True", "k"].unique())
         if was != [k_best]:
             raise SystemExit(f"{path}: validation now chooses k = {k_best}, the file's rows were "
                              f"measured at k = {was}; rerun every set (no --sets)")
         out = out[out["set"] != "validation"]
-    return merge_groups(path, out, "set", "%.6g")
+    return merge_groups(path, out, "set", "%.6g", keep_others=only is not None)
 
 
 def threads_part(ckpt: str) -> pd.DataFrame:

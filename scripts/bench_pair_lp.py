@@ -158,16 +158,10 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"gap_{col}"] = (ref - row[col]) / ref
         rows.append(row)
     df = pd.DataFrame(rows)
-    if only is None:
-        write_text_atomic(OUT, df.to_csv(index=False, float_format="%.6g"))
-    else:
-        df = merge_groups(OUT, df, "instance", "%.6g")
+    df = merge_groups(OUT, df, "instance", "%.6g", keep_others=only is not None)
     if profile:
         prof = pd.DataFrame(profile)
-        if only is None:
-            write_text_atomic(PROFILE, prof.to_csv(index=False, float_format="%.6g"))
-        else:
-            prof = merge_groups(PROFILE, prof, "instance", "%.6g")
+        prof = merge_groups(PROFILE, prof, "instance", "%.6g", keep_others=only is not None)
         plot(df, prof)
     write_text_atomic(OUT.with_suffix(".md"), markdown(df))
     pd.set_option("display.width", 200)

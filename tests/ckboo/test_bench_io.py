@@ -42,3 +42,11 @@ def test_chosen_groups_names_what_is_unknown():
         chosen_groups("a,x", ["a", "b"], "--instances")
     with pytest.raises(ValueError, match="--sets: unknown empty list"):
         chosen_groups(",", ["a"], "--sets")
+
+
+def test_a_run_over_every_group_rewrites_the_whole_file(tmp_path):
+    path = tmp_path / "g.csv"
+    merge_groups(path, pd.DataFrame({"set": ["a", "b"], "v": [1.0, 2.0]}), "set", "%g")
+    out = merge_groups(path, pd.DataFrame({"set": ["b"], "v": [3.0]}), "set", "%g",
+                       keep_others=False)
+    assert pd.read_csv(path)["set"].tolist() == ["b"] and out["v"].tolist() == [3.0]
