@@ -1,6 +1,6 @@
-"""The Deep Q-Network agent as solvers: ``dqn`` (greedy decoding, the paper's), ``dqn-search``
-(sampled rollouts + the ILS polish) and ``heuristic-ls`` (the same polish after the greedy
-heuristic, for a fair comparison).
+"""The Deep Q-Network agent as solvers: ``dqn`` (greedy decoding, the paper's) and ``dqn-search``
+(sampled rollouts + the ILS polish; ``heuristic-ls`` in :mod:`solvers.heuristic_ls` runs the
+same polish after the greedy heuristic, for a fair comparison).
 
 The network is loaded once per process from the shipped checkpoint
 (``solvers/checkpoints/dqn.pt``) or from ``checkpoint=...``; torch is imported only when a DQN
@@ -29,8 +29,8 @@ from ckboo.registry import Solver, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import NO_LIMIT, Stop
 from ckboo.threads import torch_threads
-from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
+from solvers.heuristic_ls import SEARCH_STOP
 from solvers.ils import polish
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
@@ -72,7 +72,6 @@ def _file_sha256(path: str) -> str:
 
 
 INFERENCE_THREADS = 1
-SEARCH_STOP = Stop(max_stall=100, max_iterations=2000)
 
 
 def _dead_end(instance: Instance, solver: str, t0: float, seed: int, why: str) -> Solution:
@@ -196,26 +195,3 @@ class DqnSearch(_CheckpointSolver):
                              wall_time_s=time.perf_counter() - t0, seed=seed,
                              extras=_extras(instance, self.checkpoint, rollouts=len(seqs),
                                             rollout_objective=rollout_obj, **stats))
-
-
-@register
-class HeuristicLocalSearch(Solver):
-    """The greedy heuristic followed by the same polish as ``dqn-search`` (same default
-    budget), for a fair comparison of the two starts."""
-
-    name = "heuristic-ls"
-    role = "heuristic"
-    color = "tab:brown"
-    default_stop = SEARCH_STOP
-
-    def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
-        tracker = stop.start()
-
-        def build():
-            cap = Stop(time_limit_s=stop.time_limit_s)
-            start = NearestNHeuristic().solve(instance, cap, seed=seed)
-            first = sequence_or_raise(start)
-            seq, stats = polish(instance, first, tracker, seed=seed)
-            return seq, {"start_objective": start.objective, **stats}
-
-        return packaged(instance, self.name, seed, build)

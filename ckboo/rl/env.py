@@ -7,7 +7,18 @@ instance returns). Reward of a step: -(leg distance + the new beam's dose term +
 against the beams already chosen), and the last step also pays the return leg. Paying the spread
 incrementally instead of all at the terminal step (the paper's form, ``shaped=False``) is
 potential-based with undiscounted returns: every trajectory's return is unchanged, and equals
-minus the shared evaluator's total (tested). For the network, rewards are divided by the
+minus the shared evaluator's total (tested).
+
+The insertion MDP (``insert=True``; a checkpoint's ``model_config`` says which it was trained
+on) keeps the action, which beam comes next, and changes where it goes: the beam enters the
+partial path between the two consecutive nodes where it lengthens the path least (the path is
+closed at every step: back home, or to a free end on open paths), and the step pays that
+increase. So the policy decides which beams and in what order of commitment, and cheapest
+insertion decides the path's order; the return is again minus the evaluator's total of the
+final path (tested). Why: on validation, the shipped append-MDP checkpoint's own beams put in a
+locally best order (2-opt and or-opt on the order alone) are 4.9 % above the best known
+against its 8.6 %: 3.6 of its 8.6 points are the order, which appending each beam after the
+last cannot repair. For the network, rewards are divided by the
 instance's typical step cost sigma (:func:`instance_scales`: median nearest-neighbour leg +
 median beam score + median nearest-neighbour spread) and multiplied by ``reward_scale``, so
 that Q-values have the same size on every instance; a positive factor per instance does not
@@ -161,19 +172,72 @@ def stack_instances(insts: list[Instance]) -> InstanceTensors:
     )
 
 
+def end_distances(d: InstanceTensors) -> torch.Tensor:
+    """(B, n): from each node to the path's end: back home when the instance returns, else 0."""
+    back = d.dist[torch.arange(d.batch), :, d.home]
+    return torch.where(d.return_home[:, None], back, torch.zeros_like(back))
+
+
+def extended_distances(d: InstanceTensors) -> torch.Tensor:
+    """(B, n + 1, n + 1): the distances with the path's end as node n (0 from it)."""
+    B, n = d.batch, d.n
+    dx = torch.zeros(B, n + 1, n + 1, dtype=torch.float64)
+    dx[:, :n, :n] = d.dist
+    dx[:, :n, n] = end_distances(d)
+    return dx
+
+
 @dataclass
 class State:
-    """A batch of partial trajectories (each row may be at its own step t)."""
+    """A batch of partial trajectories (each row may be at its own step t).
+
+    ``tour`` is None in the paper's MDP (append each beam after the current one). With the
+    insertion MDP it holds each row's partial path (B, N + 2): home, the chosen beams in path
+    order, then n (the path's end) padding the rest; an action then enters the path where it
+    lengthens it least, so the policy chooses which beams and the cheapest insertion where."""
 
     d: InstanceTensors
     selected: torch.Tensor  # (B, n) bool, home included
-    current: torch.Tensor  # (B,) long
+    current: torch.Tensor  # (B,) long (home throughout, with the insertion MDP)
     spread_acc: torch.Tensor  # (B, n) float64: spread of each node against the chosen beams
     t: torch.Tensor  # (B,) long: beams chosen so far
+    tour: torch.Tensor | None = None
+    dx: torch.Tensor | None = None  # extended_distances(d), shared by a rollout's states
+
+    def insertion(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, n) each node's cheapest insertion into the partial path (what it adds to the
+        path's length; inf where no allowed pair of legs admits it) and (B, n) the edge index
+        it enters at (edge k joins tour[k] and tour[k + 1])."""
+        d, tour = self.d, self.tour
+        dx = self.dx if self.dx is not None else extended_distances(d)
+        B, n = d.batch, d.n
+        a, b = tour[:, :-1], tour[:, 1:]
+        E = a.shape[1]
+        rows_a = dx.gather(1, a[..., None].expand(B, E, n + 1))  # (B, E, n + 1): dx[a_k, :]
+        d_ax = rows_a[..., :n].transpose(1, 2)  # (B, n, E)
+        d_xb = dx[:, :n, :].gather(2, b[:, None, :].expand(B, n, E))  # (B, n, E)
+        base = rows_a.gather(2, b[..., None]).squeeze(-1)  # (B, E)
+        ins = d_ax + d_xb - base[:, None, :]
+        valid = torch.arange(E)[None, :] <= self.t[:, None]  # edges of the partial path
+        ins = ins.masked_fill(~valid[:, None, :], float("inf"))
+        cost, pos = ins.min(dim=2)
+        return cost.clamp(min=0.0), pos
+
+    def travel_costs(self) -> torch.Tensor:
+        """(B, n): the path length each candidate adds now (inf where not allowed)."""
+        if self.tour is not None:
+            return self.insertion()[0]
+        d = self.d
+        ar = torch.arange(d.batch)
+        last = (self.t == d.n_beams - 1) & d.return_home
+        back = d.dist[ar, :, d.home]
+        return d.dist[ar, self.current] + torch.where(last[:, None], back, torch.zeros_like(back))
 
     def step_costs(self) -> torch.Tensor:
         """(B, n): the objective each candidate adds now (inf where not allowed)."""
         d = self.d
+        if self.tour is not None:
+            return self.insertion()[0] + d.score + self.spread_acc
         ar = torch.arange(d.batch)
         cost = d.dist[ar, self.current] + d.score + self.spread_acc
         last = (self.t == d.n_beams - 1) & d.return_home
@@ -184,8 +248,10 @@ class State:
         return ~self.selected & torch.isfinite(self.step_costs())
 
     @classmethod
-    def from_prefixes(cls, d: InstanceTensors, prefix: torch.Tensor, t: torch.Tensor) -> State:
-        """States after the first t[b] beams of prefix[b] (replay sampling)."""
+    def from_prefixes(cls, d: InstanceTensors, prefix: torch.Tensor, t: torch.Tensor,
+                      insert: bool = False) -> State:
+        """States after the first t[b] beams of prefix[b] (replay sampling; with ``insert``,
+        the actions are replayed into the path one by one)."""
         B, n = d.batch, d.n
         ar = torch.arange(B)
         valid = torch.arange(prefix.shape[1])[None, :] < t[:, None]
@@ -196,19 +262,50 @@ class State:
         chosen = selected.clone()
         chosen[ar, d.home] = False
         spread_acc = torch.bmm(d.spread, chosen.double()[..., None]).squeeze(-1)
-        last = prefix[ar, (t - 1).clamp(min=0)]
-        current = torch.where(t > 0, last, d.home)
-        return cls(d, selected, current, spread_acc, t.clone())
+        if not insert:
+            last = prefix[ar, (t - 1).clamp(min=0)]
+            current = torch.where(t > 0, last, d.home)
+            return cls(d, selected, current, spread_acc, t.clone())
+        dx = extended_distances(d)
+        tour = empty_tour(d)
+        rows = ar[:, None]
+        edges = torch.arange(tour.shape[1] - 1)[None, :]
+        for k in range(int(t.max()) if t.numel() else 0):
+            # the one node each row enters now: the same sums, in the same order, as insertion()
+            a, b, x = tour[:, :-1], tour[:, 1:], prefix[:, k:k + 1]
+            ins = dx[rows, a, x] + dx[rows, x, b] - dx[rows, a, b]
+            pos = ins.masked_fill(edges > k, float("inf")).min(dim=1).indices
+            tour = torch.where((k < t)[:, None], inserted(tour, pos, x[:, 0]), tour)
+        return cls(d, selected, d.home.clone(), spread_acc, t.clone(), tour, dx)
+
+
+def empty_tour(d: InstanceTensors) -> torch.Tensor:
+    """(B, N + 2): home, then the path's end (n) everywhere else."""
+    tour = torch.full((d.batch, d.n_beams + 2), d.n, dtype=torch.long)
+    tour[:, 0] = d.home
+    return tour
+
+
+def inserted(tour: torch.Tensor, edge: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Each row's tour with x[b] entered on edge[b] (after position edge[b])."""
+    idx = torch.arange(tour.shape[1])[None, :]
+    shifted = torch.cat([tour[:, :1], tour[:, :-1]], dim=1)
+    e = edge[:, None]
+    return torch.where(idx <= e, tour, torch.where(idx == e + 1, x[:, None], shifted))
 
 
 class BatchEnv:
-    """B same-size instances stepped together; all state is tensors."""
+    """B same-size instances stepped together; all state is tensors. ``insert`` selects the
+    insertion MDP (:class:`State`); ``sequence`` always holds the actions in the order taken,
+    :meth:`paths` the beam sequences they make."""
 
     def __init__(self, data: InstanceTensors, reward_scale: float = 1.0, shaped: bool = True,
-                 normalized: bool = True):
+                 normalized: bool = True, insert: bool = False):
         self.d = data
         self.reward_scale = reward_scale
         self.shaped = shaped
+        self.insert = insert
+        self._dx = extended_distances(data) if insert else None
         # rewards in units of each instance's typical step cost (what the network learns in)
         self._unit = reward_scale / data.cost_scale if normalized else torch.full_like(
             data.cost_scale, reward_scale)
@@ -223,6 +320,7 @@ class BatchEnv:
         self.t = 0
         self.sequence = torch.zeros(B, self.d.n_beams, dtype=torch.long)
         self.spread_acc = torch.zeros(B, n, dtype=torch.float64)  # sum of spread against the chosen beams
+        self.tour = empty_tour(self.d) if self.insert else None
 
     @property
     def done(self) -> bool:
@@ -230,7 +328,7 @@ class BatchEnv:
 
     def state(self) -> State:
         t = torch.full((self.d.batch,), self.t, dtype=torch.long)
-        return State(self.d, self.selected, self.current, self.spread_acc, t)
+        return State(self.d, self.selected, self.current, self.spread_acc, t, self.tour, self._dx)
 
     def step_costs(self) -> torch.Tensor:
         return self.state().step_costs()
@@ -238,28 +336,41 @@ class BatchEnv:
     def action_mask(self) -> torch.Tensor:
         return self.state().action_mask()
 
+    def paths(self) -> list[list[int]]:
+        """Each row's beam sequence so far: the actions in order, or the path they built."""
+        if self.tour is None:
+            return [row[:self.t].tolist() for row in self.sequence]
+        return [row[1:1 + self.t].tolist() for row in self.tour]
+
     def step(self, action: torch.Tensor) -> torch.Tensor:
         """Apply one action per instance; returns the scaled rewards (B,)."""
         ar = torch.arange(self.d.batch)
-        mask = self.action_mask()
-        if not bool(mask[ar, action].all()):
+        state = self.state()
+        cost = state.step_costs()
+        if not bool((~self.selected[ar, action] & torch.isfinite(cost[ar, action])).all()):
             raise ValueError("an action picks a visited node or crosses a forbidden edge")
         last = self.t == self.d.n_beams - 1
-        leg = self.d.dist[ar, self.current, action]
         spread_inc = self.spread_acc[ar, action]
-        r = leg + self.d.score[ar, action]
+        if self.insert:
+            ins, pos = state.insertion()
+            r = ins[ar, action] + self.d.score[ar, action]
+            self.tour = inserted(self.tour, pos[ar, action], action)
+        else:
+            r = self.d.dist[ar, self.current, action] + self.d.score[ar, action]
         if self.shaped:
             r = r + spread_inc
         self.spread_acc = self.spread_acc + self.d.spread[ar, action]
         self.sequence[:, self.t] = action
         self.selected[ar, action] = True
-        self.current = action
+        if not self.insert:
+            self.current = action
         self.t += 1
         if last:
             if not self.shaped:  # the paper's form: all of the spread at the terminal step
                 seq = self.sequence
                 pair = self.d.spread[ar[:, None, None], seq[:, :, None], seq[:, None, :]]
                 r = r + torch.triu(pair, diagonal=1).sum(dim=(1, 2))
-            back = self.d.dist[ar, action, self.d.home]
-            r = r + torch.where(self.d.return_home, back, torch.zeros_like(back))
+            if not self.insert:  # the insertion MDP's path is closed at every step
+                back = self.d.dist[ar, action, self.d.home]
+                r = r + torch.where(self.d.return_home, back, torch.zeros_like(back))
         return -r * self._unit

@@ -7,11 +7,14 @@
     obs, reward, terminated, truncated, info = env.step(int(info["action_mask"].argmax()))
 
 One episode is one instance: each action appends a beam (a node index); the episode ends after
-``n_beams`` of them. ``reset`` takes the next instance of ``instances`` (a file, a folder of
-files, an :class:`~ckboo.instance.Instance` or a list of them; all with one node count, so that
-the spaces are fixed), in an order drawn from the reset seed. Rewards are minus what each step
-adds to the objective, in objective units: an episode's return is minus the shared evaluator's
-total for the chosen sequence, so an agent trained here is scored the same way as every solver.
+``n_beams`` of them. With ``insert=True`` it is the insertion MDP instead (each beam enters the
+path where it lengthens it least, :class:`ckboo.rl.env.State`; the MDP of the checkpoints whose
+``model_config`` says ``insert``), and ``current`` stays at home. ``reset`` takes the next
+instance of ``instances`` (a file, a folder of files, an :class:`~ckboo.instance.Instance` or a
+list of them; all with one node count, so that the spaces are fixed), in an order drawn from
+the reset seed. Rewards are minus what each step adds to the objective, in objective units:
+an episode's return is minus the shared evaluator's total for the sequence built, so an agent
+trained here is scored the same way as every solver.
 
 Observations (a ``Dict``), the same normalized view the suite's DQN gets (:mod:`ckboo.rl.env`):
 ``node_features`` (n, 13: coordinates from the isocenter in units of L, dose features relative
@@ -70,8 +73,9 @@ class BeamOrientationEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, instances: Instance | str | Path | Sequence[Instance | str | Path],
-                 invalid_penalty: float = 100.0) -> None:
+                 invalid_penalty: float = 100.0, insert: bool = False) -> None:
         self.instances = _load(instances)
+        self.insert = bool(insert)
         self.invalid_penalty = float(invalid_penalty)
         n = self.instances[0].n_nodes
         self.observation_space = spaces.Dict({
@@ -97,7 +101,8 @@ class BeamOrientationEnv(gym.Env):
         self.instance = self.instances[int(self._order[self._next])]
         self._next += 1
         # objective units: the return is minus the evaluator's total
-        self._env = BatchEnv(stack_instances([self.instance]), reward_scale=1.0, normalized=False)
+        self._env = BatchEnv(stack_instances([self.instance]), reward_scale=1.0, normalized=False,
+                             insert=self.insert)
         return self._observe(self.action_masks())
 
     def step(self, action):
@@ -125,8 +130,8 @@ class BeamOrientationEnv(gym.Env):
     # ----- helpers ------------------------------------------------------------------------------
     @property
     def sequence(self) -> list[int]:
-        """The beams chosen so far in this episode."""
-        return [] if self._env is None else self._env.sequence[0, :self._env.t].tolist()
+        """The beam sequence built so far in this episode (with ``insert``: the path's order)."""
+        return [] if self._env is None else self._env.paths()[0]
 
     def _observe(self, mask: np.ndarray, invalid_action: bool = False) -> tuple[dict, dict]:
         """(observation, info) of the current state, given its action mask."""

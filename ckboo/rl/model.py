@@ -12,8 +12,9 @@ Head (paper 3.7): for every candidate node, an MLP with hidden layers 128-64-32,
 output activation reads the candidate's embedding with the state context (current node's
 embedding, mean embedding of the chosen beams, graph mean) and the candidate's step features
 (distance from the current node, dose term, spread increment, return leg on the last step,
-steps left); a state-value MLP on the context adds the part shared by all actions (the cost
-of the remaining steps, dueling-style). With ``residual`` the output is
+steps left; in the insertion MDP the path's cheapest increase replaces the first and the
+return leg is 0, the path being closed throughout); a state-value MLP on the context adds the
+part shared by all actions (the cost of the remaining steps, dueling-style). With ``residual`` the output is
 Q = -reward_scale x (greedy step cost / sigma) + V(s) + f(s, a), the last layer of f starting
 at zero, sigma the instance's typical step cost: training starts from the greedy policy and only
 has to learn the look-ahead, and the bound on f means the same share of a step on every scale.
@@ -43,6 +44,7 @@ class ModelConfig:
     residual: bool = True
     reward_scale: float = 0.05  # per unit of the instance's typical step cost (sigma)
     correction: float = 0.05  # |f| <= correction (scaled reward units, about one step cost)
+    insert: bool = False  # the insertion MDP (ckboo.rl.env.State): trained and decoded with it
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -127,7 +129,8 @@ class QNetwork(nn.Module):
         # step features in units of the instance's typical step cost, log-compressed: a heavy
         # tail or a large scale never reaches the network as a raw value far outside training
         sigma = d.cost_scale[:, None]
-        cost = env.step_costs() / sigma
+        ins = env.insertion()[0] if env.tour is not None else None
+        cost = (env.step_costs() if ins is None else ins + d.score + env.spread_acc) / sigma
         finite = torch.isfinite(cost)
         allowed = ~env.selected & finite  # = env.action_mask(), without computing the costs twice
         last = ((env.t == d.n_beams - 1) & d.return_home).float()[:, None]
@@ -136,9 +139,12 @@ class QNetwork(nn.Module):
         def unit(x: torch.Tensor) -> torch.Tensor:
             return torch.log1p(torch.nan_to_num(x / sigma, posinf=far).clamp(0.0, far)).float()
 
+        if env.tour is None:  # the leg from the current node, and the return leg at the end
+            travel, back = unit(d.dist[ar, env.current]), unit(d.dist[ar, :, d.home]) * last
+        else:  # what entering the path adds to its length (the path is closed throughout)
+            travel, back = unit(ins), torch.zeros(B, n)
         step = torch.stack([
-            unit(d.dist[ar, env.current]), unit(d.score), unit(env.spread_acc),
-            unit(d.dist[ar, :, d.home]) * last,
+            travel, unit(d.score), unit(env.spread_acc), back,
             ((d.n_beams - env.t).float() / d.n_beams)[:, None].expand(B, n)], dim=-1)
         steps_left = ((d.n_beams - env.t).float() / d.n_beams)[:, None]
         f = self._head(h, ctx, step)

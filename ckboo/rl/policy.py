@@ -44,14 +44,14 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
 def rollout_tensors(net: QNetwork, data: InstanceTensors, tau: float = 0.0,
                     generator: torch.Generator | None = None, deadline: float | None = None
                     ) -> list[list[int]]:
-    env = BatchEnv(data, reward_scale=net.cfg.reward_scale)
+    env = BatchEnv(data, reward_scale=net.cfg.reward_scale, insert=net.cfg.insert)
     bias = net.edge_bias(env.d)  # static per instance: computed once per rollout, not per step
     while not env.done:
         if deadline is not None and time.perf_counter() >= deadline:
             raise DecodeTimeout(f"wall limit reached after {env.t} of {env.d.n_beams} steps")
         q = net(env.state(), bias)
         env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
-    return [row.tolist() for row in env.sequence]
+    return env.paths()
 
 
 def symmetry_maps(k: int) -> np.ndarray:

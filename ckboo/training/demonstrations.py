@@ -10,9 +10,11 @@ gives it the look-ahead that epsilon/softmax exploration alone finds too slowly 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -58,6 +60,113 @@ def make_demonstrations(instances: list[Instance], max_stall: int = 20, workers:
                 out.append(d)
                 bar.update()
     bar.close()
+    return out
+
+
+def _insertion_costs(D: np.ndarray, tour: list[int], x: int) -> np.ndarray:
+    """What entering x on each edge of ``tour`` adds to its length (inf over a forbidden leg)."""
+    t = np.asarray(tour)
+    with np.errstate(invalid="ignore"):
+        c = D[t[:-1], x] + D[x, t[1:]] - D[t[:-1], t[1:]]
+    return np.where(np.isnan(c), np.inf, c)
+
+
+def _reinsertion(D: np.ndarray, tour: list[int], i: int) -> tuple[bool, float]:
+    """Would the insertion MDP put tour[i] back where it is, and what does that cost (for a
+    beam it would put elsewhere: minus how much more its own place costs than the cheapest)."""
+    c = _insertion_costs(D, tour[:i] + tour[i + 1:], tour[i])
+    k = int(np.argmin(c))  # where the MDP would put it (the first of equals)
+    if k == i - 1 and np.isfinite(c[k]):
+        return True, float(c[k])
+    with np.errstate(all="ignore"):
+        gap = c[k] - c[i - 1]
+    return False, float(-np.inf if np.isnan(gap) else gap)
+
+
+def _extended(instance: Instance) -> np.ndarray:
+    """The distances the insertion MDP uses, with the path's end as node n (0 from it)."""
+    n = instance.n_nodes
+    D = np.zeros((n + 1, n + 1))
+    D[:n, :n] = np.where(instance.allowed | np.eye(n, dtype=bool), instance.dist, np.inf)
+    D[:n, n] = D[:n, instance.home] if instance.return_home else 0.0
+    return D
+
+
+def insertion_order(instance: Instance, sequence: Sequence[int], max_expansions: int = 2000
+                    ) -> list[int]:
+    """An order of the beams of ``sequence`` from which the insertion MDP (each beam enters the
+    path where it lengthens it least) rebuilds this very path, for the margin loss to imitate.
+
+    Many orders rebuild the same path; the one taken agrees as often as it can with the greedy
+    step the network's output starts from (the cheapest step cost): each step enters, of the
+    expert's beams whose cheapest place keeps the partial path in the expert's order, the one
+    whose step costs least, backtracking from dead ends (at most ``max_expansions`` states; the
+    partial path is then the expert's path restricted to the beams entered, so a set of beams
+    is a state). Where that finds nothing, the path is taken apart backwards instead (a beam
+    that would go back exactly where it was, else the one nearest to it), and the rebuilt path
+    differs from the expert's from the first inexact step on. The order returned is always one
+    the MDP can play (forbidden edges included). Measured on 384 training-family instances (12
+    demonstration rounds, ILS at stall 3): 376 paths rebuilt exactly, +0.04 % in objective over
+    all 384 on average; 40 of 40 validation paths of the stall-20 expert rebuilt exactly."""
+    D = _extended(instance)
+    seq = [int(v) for v in sequence]
+    rank = {v: k for k, v in enumerate([instance.home, *seq, D.shape[0] - 1])}
+    dead: set[frozenset[int]] = set()
+    expansions = 0
+
+    def forward(tour: list[int], left: frozenset[int], ssum: np.ndarray) -> list[int] | None:
+        nonlocal expansions
+        if not left:
+            return []
+        if left in dead or expansions >= max_expansions:
+            return None
+        expansions += 1
+        cands = []
+        for x in sorted(left, key=rank.__getitem__):
+            c = _insertion_costs(D, tour, x)
+            k = int(np.argmin(c))
+            if np.isfinite(c[k]) and rank[tour[k]] < rank[x] < rank[tour[k + 1]]:
+                cands.append((float(c[k] + instance.beam_score[x] + ssum[x]), rank[x], x, k))
+        for _, _, x, k in sorted(cands):
+            rest = forward(tour[:k + 1] + [x] + tour[k + 1:], left - {x}, ssum + instance.spread[x])
+            if rest is not None:
+                return [x, *rest]
+        dead.add(left)
+        return None
+
+    found = forward([instance.home, D.shape[0] - 1], frozenset(seq), np.zeros(instance.n_nodes))
+    if found is not None:
+        return found
+    tour, taken = [instance.home, *seq, D.shape[0] - 1], []
+    while len(tour) > 2:
+        keys = [(*_reinsertion(D, tour, i), i) for i in range(1, len(tour) - 1)]
+        _, _, i = max(keys, key=lambda k: (k[0], k[1]))
+        taken.append(tour.pop(i))
+    return _playable(instance, D, taken[::-1])
+
+
+def _playable(instance: Instance, D: np.ndarray, order: list[int]) -> list[int]:
+    """``order`` replayed forwards: each step the first beam of it that can enter the path now
+    (a finite insertion), else the beam outside it that adds least to the objective."""
+    tour, left, out = [instance.home, D.shape[0] - 1], list(order), []
+    chosen = np.zeros(instance.n_nodes, dtype=bool)
+    chosen[instance.home] = True
+    for _ in range(len(order)):
+        pick = next((x for x in left if np.isfinite(_insertion_costs(D, tour, x)).any()), None)
+        if pick is None:
+            others = [int(x) for x in instance.beam_nodes if not chosen[x] and x not in left]
+            costs = [float(_insertion_costs(D, tour, x).min() + instance.beam_score[x]
+                           + instance.spread[x, out].sum()) for x in others]
+            if not others or not np.isfinite(min(costs)):
+                raise ValueError(f"{instance.name}: no beam can enter the path (forbidden edges)")
+            pick = others[int(np.argmin(costs))]
+            left.pop()  # the plan's last beam makes room
+        else:
+            left.remove(pick)
+        c = _insertion_costs(D, tour, pick)
+        tour.insert(int(np.argmin(c)) + 1, pick)
+        chosen[pick] = True
+        out.append(pick)
     return out
 
 

@@ -5,7 +5,9 @@ One file, every hyperparameter below.
     python -m ckboo.training.train_dqn --rounds 300 --resume runs/dqn/last.pt --out runs/dqn
 
 (``--resume`` goes on to ``--rounds`` self-play rounds in all, with a fresh replay and without
-demonstrations: neither is stored in the checkpoint.)
+demonstrations: neither is stored in the checkpoint.) ``--insert true`` trains on the insertion
+MDP (:class:`ckboo.rl.env.State`); the expert's paths then become orders of their beams that
+rebuild them by insertion (:func:`ckboo.training.demonstrations.insertion_order`).
 
 Instances come from the training family (:mod:`ckboo.family`: 50-300 nodes, N 10-40, dose
 scale x0.1-x10, 1-5 OARs, K 0-0.02, caps down to -15 degrees, offsets, forbidden edges, open and
@@ -65,7 +67,7 @@ from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
 from ckboo.stop import Stop
-from ckboo.training.demonstrations import make_demonstrations, margin_loss
+from ckboo.training.demonstrations import insertion_order, make_demonstrations, margin_loss
 
 
 @dataclass
@@ -83,6 +85,7 @@ class Args:
     residual: bool = True
     reward_scale: float = 0.05  # the paper's gamma, per unit of the instance's typical step cost
     correction: float = 0.1  # bound of the learned correction (about two step costs)
+    insert: bool = False  # the insertion MDP: each beam enters the path where it adds least
     # learning
     lr: float = 2e-4  # the paper's 4e-4 diverged here in plain DQN within 2 minutes (12.1 -> 48)
     batch: int = 32
@@ -179,7 +182,7 @@ def train(a: Args) -> dict:
     g = torch.Generator().manual_seed(a.seed)
     torch.set_num_threads(a.threads)
     cfg = ModelConfig(dim=a.dim, heads=a.heads, layers=a.layers, ffn=a.ffn, residual=a.residual,
-                      reward_scale=a.reward_scale, correction=a.correction)
+                      reward_scale=a.reward_scale, correction=a.correction, insert=a.insert)
     net = QNetwork(cfg)
     episodes = updates = rounds_played = 0
     log: list[dict] = []
@@ -214,9 +217,11 @@ def train(a: Args) -> dict:
 
     def play_back(insts: list, seqs: np.ndarray) -> Round:
         d = stack_instances(insts)
-        env = BatchEnv(d, reward_scale=a.reward_scale)
+        env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
+        if cfg.insert:  # the expert's beams in an order that rebuilds its path by insertion
+            seqs = np.array([insertion_order(i, s) for i, s in zip(insts, seqs, strict=True)])
         r = torch.stack([env.step(torch.as_tensor(seqs[:, t])) for t in range(d.n_beams)], dim=1)
-        return Round(d, seqs, r.numpy(), a.n_step, a.alpha)
+        return Round(d, env.sequence.numpy(), r.numpy(), a.n_step, a.alpha)
 
     # ---- demonstrations: expert trajectories on their own rounds (seeds apart from episodes) ----
     demo_rounds: list[Round] = []
@@ -245,13 +250,13 @@ def train(a: Args) -> dict:
         d_b = rnd.tensors(b["row"])
         N = d_b.n_beams
         prefix = torch.as_tensor(b["prefix"])
-        q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"])))
+        q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"]), cfg.insert))
         act = torch.as_tensor(b["action"])
         q = q_all.gather(1, act[:, None]).squeeze(1)
         with torch.no_grad():
             tn = torch.as_tensor(b["t_next"])
             done = tn >= N
-            s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1))
+            s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1), cfg.insert)
             a2 = net(s2).argmax(1)
             q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
             y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
@@ -325,7 +330,7 @@ def train(a: Args) -> dict:
             tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
             insts = round_instances(rounds_played)
             d = stack_instances(insts)
-            env = BatchEnv(d, reward_scale=a.reward_scale)
+            env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
             rewards = torch.zeros(a.n_envs, d.n_beams, dtype=torch.float64)
             with torch.no_grad():
                 while not env.done:

@@ -17,10 +17,11 @@ from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import augmented, augmented_decode, greedy_decode, symmetry_maps
 
 
-def random_net(seed: int = 0) -> QNetwork:
+def random_net(seed: int = 0, insert: bool = False) -> QNetwork:
     """A network whose decisions depend on every input (no residual greedy baseline)."""
     torch.manual_seed(seed)
-    return QNetwork(ModelConfig(dim=32, heads=4, layers=2, ffn=64, residual=False)).eval()
+    return QNetwork(ModelConfig(dim=32, heads=4, layers=2, ffn=64, residual=False,
+                                insert=insert)).eval()
 
 
 def renumbered(inst: Instance, perm: np.ndarray) -> Instance:
@@ -42,7 +43,7 @@ def test_greedy_decision_is_exactly_equivariant_to_renumbering_the_nodes(seed):
     perm = np.random.default_rng(seed).permutation(inst.n_nodes)
     other = renumbered(inst, perm)
     inv = np.argsort(perm)
-    for net in (random_net(seed), random_net(seed + 10)):
+    for net in (random_net(seed), random_net(seed + 10), random_net(seed, insert=True)):
         seq = greedy_decode(net, [inst])[0]
         assert greedy_decode(net, [other])[0] == [int(inv[v]) for v in seq]
         assert evaluate(other, [int(inv[v]) for v in seq]).total == pytest.approx(
@@ -58,9 +59,9 @@ def test_greedy_decision_is_exactly_invariant_to_translating_and_scaling_coordin
                            isocenter_mm=(inst.isocenter / 10.0).tolist())
     for x in (moved, cm):
         assert np.allclose(static_features(x), static_features(inst), atol=1e-6)
-    net = random_net(4)
-    seq = greedy_decode(net, [inst])[0]
-    assert greedy_decode(net, [moved])[0] == seq and greedy_decode(net, [cm])[0] == seq
+    for net in (random_net(4), random_net(4, insert=True)):
+        seq = greedy_decode(net, [inst])[0]
+        assert greedy_decode(net, [moved])[0] == seq and greedy_decode(net, [cm])[0] == seq
 
 
 def test_symmetry_maps_are_fixed_orthogonal_maps_with_the_identity_first():
@@ -147,14 +148,15 @@ def test_shipped_checkpoint_warns_on_a_planted_instance_and_not_on_validation():
     assert any(w.startswith("nodes = 400") for w in dqn.solve(big, seed=0).extras["warnings"])
 
 
-def test_gymnasium_env_passes_the_checker_and_returns_minus_the_objective():
+@pytest.mark.parametrize("insert", [False, True])
+def test_gymnasium_env_passes_the_checker_and_returns_minus_the_objective(insert):
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
 
     import ckboo.rl.gym_env  # noqa: F401  (registers the id)
 
     files = sorted((INSTANCES_DIR / "validation").glob("*.json"))[:3]
-    env = gym.make("ckboo/BeamOrientation-v0", instances=files)
+    env = gym.make("ckboo/BeamOrientation-v0", instances=files, insert=insert)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)

@@ -71,6 +71,89 @@ def test_state_from_prefixes_matches_stepping():
     assert torch.allclose(s.spread_acc, env.spread_acc)
 
 
+@pytest.mark.parametrize("ret", [True, False])
+def test_insertion_mdp_return_is_minus_the_evaluator_total_of_the_path_it_built(ret):
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=30, n_beams=8, return_home=ret))
+             for s in range(3)]
+    insts[0] = insts[0].with_changes(forbidden=[[0, 3], [4, 5], [6, 9]])
+    env = BatchEnv(stack_instances(insts), insert=True, normalized=False)
+    g = torch.Generator().manual_seed(0)
+    total = torch.zeros(3, dtype=torch.float64)
+    while not env.done:
+        total += env.step(torch.multinomial(env.action_mask().double(), 1, generator=g).squeeze(1))
+    paths = env.paths()
+    assert sorted(paths[0]) == sorted(env.sequence[0].tolist()) and paths != env.sequence.tolist()
+    for inst, path, r in zip(insts, paths, total.tolist(), strict=True):
+        assert r == pytest.approx(-evaluate(inst, path).total, rel=1e-12)
+
+
+def test_insertion_enters_each_beam_where_it_lengthens_the_path_least():
+    inst = random_instance(2, GeneratorConfig(n_beam_nodes=20, n_beams=6, return_home=False))
+    env = BatchEnv(stack_instances([inst]), insert=True)
+    for a in (3, 11, 7):
+        env.step(torch.tensor([a]))
+    ins, _ = env.state().insertion()
+    path = env.paths()[0]
+    for x in inst.beam_nodes[~np.isin(inst.beam_nodes, path)]:
+        best = min(evaluate(inst, path[:k] + [int(x)] + path[k:], full_length=False).distance
+                   for k in range(len(path) + 1))
+        assert float(ins[0, x]) == pytest.approx(best - evaluate(inst, path, full_length=False).distance,
+                                                 abs=1e-12)
+
+
+def test_insertion_state_from_prefixes_matches_stepping():
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=20, n_beams=5, return_home=s == 0))
+             for s in range(2)]
+    d = stack_instances(insts)
+    env = BatchEnv(d, insert=True)
+    for a in ([3, 4], [7, 9], [1, 2]):
+        env.step(torch.tensor(a))
+    s = State.from_prefixes(d, env.sequence, torch.tensor([3, 3]), insert=True)
+    assert torch.equal(s.tour, env.tour) and torch.equal(s.selected, env.selected)
+    assert torch.allclose(s.step_costs(), env.step_costs())
+    s1 = State.from_prefixes(d, env.sequence, torch.tensor([1, 3]), insert=True)
+    assert s1.tour[0, :3].tolist() == [insts[0].home, 3, d.n] and torch.equal(s1.tour[1], env.tour[1])
+
+
+def test_insertion_order_rebuilds_the_paths_the_insertion_mdp_builds():
+    from ckboo.training.demonstrations import insertion_order
+
+    insts = [random_instance(s, GeneratorConfig(n_beam_nodes=30, n_beams=10, return_home=s % 2 == 0))
+             for s in range(6)]
+    d = stack_instances(insts)
+    env = BatchEnv(d, insert=True)
+    g = torch.Generator().manual_seed(1)
+    while not env.done:
+        env.step(torch.multinomial(env.action_mask().double(), 1, generator=g).squeeze(1))
+    orders = [insertion_order(i, p) for i, p in zip(insts, env.paths(), strict=True)]
+    again = BatchEnv(d, insert=True)
+    for t in range(d.n_beams):
+        again.step(torch.tensor([o[t] for o in orders]))
+    assert again.paths() == env.paths()
+
+
+def test_insertion_order_of_any_path_is_playable_with_forbidden_edges():
+    from ckboo.training.demonstrations import insertion_order
+
+    rng = np.random.default_rng(0)
+    insts = []
+    for s in range(6):
+        inst = random_instance(s, GeneratorConfig(n_beam_nodes=30, n_beams=10, return_home=s % 2 == 0))
+        pairs = [[int(a), int(b)] for a in range(31) for b in range(a + 1, 31) if rng.random() < 0.3]
+        insts.append(inst.with_changes(forbidden=pairs))
+    d = stack_instances(insts)
+    walk = BatchEnv(d)  # paths the append MDP builds: mostly not ones insertion can
+    g = torch.Generator().manual_seed(2)
+    while not walk.done:
+        walk.step(torch.multinomial(walk.action_mask().double(), 1, generator=g).squeeze(1))
+    orders = [insertion_order(i, p) for i, p in zip(insts, walk.paths(), strict=True)]
+    env = BatchEnv(d, insert=True)
+    for t in range(d.n_beams):  # raises if any step is not allowed
+        env.step(torch.tensor([o[t] for o in orders]))
+    assert all(np.isfinite(evaluate(i, p).total) for i, p in zip(insts, env.paths(), strict=True))
+    assert env.paths() != walk.paths()
+
+
 def test_sum_tree_and_prioritized_sampling_proportions():
     tree = SumTree(4)
     tree.update(np.arange(4), np.array([1.0, 2.0, 3.0, 4.0]))
@@ -126,12 +209,16 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
-def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path):
+@pytest.mark.parametrize("insert", [False, True])
+def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, insert):
     from ckboo.training.train_dqn import Args, train
 
     s = train(Args(rounds=3, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=4,
                    updates_per_round=5, eval_every_rounds=2, val_size=4, family_val_size=3,
-                   replay_rounds=4, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1))
+                   replay_rounds=4, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1,
+                   insert=insert))
+    net, _ = load_checkpoint(tmp_path / "best.pt")
+    assert net.cfg.insert is insert
     assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
     assert s["episodes"] == 12 and s["rounds"] == 3 and s["stopped_by"] == "rounds"
     for f in ("best.pt", "last.pt", "train_log.csv", "summary.json", "training.png"):
