@@ -178,3 +178,15 @@ def margin_loss(q: torch.Tensor, expert: torch.Tensor, margin: float) -> torch.T
     bonus[ar, expert] = 0.0
     return (q + bonus).max(dim=1).values - q[ar, expert]
 
+
+
+def set_margin_loss(q: torch.Tensor, expert: torch.Tensor, margin: float) -> torch.Tensor:
+    """The margin loss when the expert's decision is a set, not one action: in the insertion
+    MDP every beam the expert still has to place (``expert``, a (B, n) mask) rebuilds its path
+    in some order, so per row max_a [Q(s, a) + margin * (a not in the set)] - max_{a in set}
+    Q(s, a): zero once the best of the set leads every beam outside it by the margin, whatever
+    the order within the set. (The one-action loss would push apart beams that are equally
+    right, and pull the network off the cheapest step it starts from.)"""
+    bonus = torch.where(expert, torch.zeros_like(q), torch.full_like(q, margin))
+    best_in = q.masked_fill(~expert, float("-inf")).max(dim=1).values
+    return (q + bonus).max(dim=1).values - best_in

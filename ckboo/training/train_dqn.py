@@ -67,7 +67,12 @@ from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
 from ckboo.stop import Stop
-from ckboo.training.demonstrations import insertion_order, make_demonstrations, margin_loss
+from ckboo.training.demonstrations import (
+    insertion_order,
+    make_demonstrations,
+    margin_loss,
+    set_margin_loss,
+)
 
 
 @dataclass
@@ -261,7 +266,12 @@ def train(a: Args) -> dict:
             q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
             y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
         loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
-        if demo:
+        if demo and cfg.insert:  # the expert's decision: the beams it has still to place
+            later = torch.arange(N)[None, :] >= torch.as_tensor(b["t"])[:, None]
+            expert = torch.zeros_like(q_all, dtype=torch.bool)
+            expert[torch.arange(len(act))[:, None].expand_as(prefix)[later], prefix[later]] = True
+            loss = loss + a.margin_weight * set_margin_loss(q_all, expert, a.margin).mean()
+        elif demo:
             loss = loss + a.margin_weight * margin_loss(q_all, act, a.margin).mean()
         return loss, (q - y).detach()
 

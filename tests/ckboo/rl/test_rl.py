@@ -266,6 +266,18 @@ def test_margin_loss_is_zero_only_when_the_expert_leads_by_the_margin():
     assert margin_loss(q, torch.tensor([1, 1]), 0.01)[0] == pytest.approx(0.51)
 
 
+def test_set_margin_loss_asks_only_that_the_best_of_the_set_leads_the_rest():
+    from ckboo.training.demonstrations import set_margin_loss
+
+    q = torch.tensor([[1.0, 0.2, 0.5, float("-inf")], [0.3, 1.0, 0.995, 0.0]])
+    expert = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    loss = set_margin_loss(q, expert, margin=0.01)
+    assert loss[0] == 0.0  # beam 1 is in the set and below beam 2: no matter, beam 0 leads
+    assert loss[1] == pytest.approx(0.71)  # the set's best (0.3) against 1.0 + the margin
+    both = torch.tensor([[True, True, False, False], [False, True, True, False]])
+    assert set_margin_loss(q, both, 0.01)[1] == 0.0
+
+
 def test_demonstrations_are_deterministic_and_evaluated():
     from ckboo.objective import evaluate
     from ckboo.training.demonstrations import make_demonstrations
