@@ -223,16 +223,6 @@ class State:
         cost, pos = ins.min(dim=2)
         return cost.clamp(min=0.0), pos
 
-    def travel_costs(self) -> torch.Tensor:
-        """(B, n): the path length each candidate adds now (inf where not allowed)."""
-        if self.tour is not None:
-            return self.insertion()[0]
-        d = self.d
-        ar = torch.arange(d.batch)
-        last = (self.t == d.n_beams - 1) & d.return_home
-        back = d.dist[ar, :, d.home]
-        return d.dist[ar, self.current] + torch.where(last[:, None], back, torch.zeros_like(back))
-
     def step_costs(self) -> torch.Tensor:
         """(B, n): the objective each candidate adds now (inf where not allowed)."""
         d = self.d
@@ -346,13 +336,16 @@ class BatchEnv:
         """Apply one action per instance; returns the scaled rewards (B,)."""
         ar = torch.arange(self.d.batch)
         state = self.state()
-        cost = state.step_costs()
+        if self.insert:  # the insertion once: for the check, the reward and where it goes
+            ins, pos = state.insertion()
+            cost = ins + self.d.score + self.spread_acc
+        else:
+            cost = state.step_costs()
         if not bool((~self.selected[ar, action] & torch.isfinite(cost[ar, action])).all()):
             raise ValueError("an action picks a visited node or crosses a forbidden edge")
         last = self.t == self.d.n_beams - 1
         spread_inc = self.spread_acc[ar, action]
         if self.insert:
-            ins, pos = state.insertion()
             r = ins[ar, action] + self.d.score[ar, action]
             self.tour = inserted(self.tour, pos[ar, action], action)
         else:
