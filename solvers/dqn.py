@@ -25,13 +25,13 @@ import numpy as np
 
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
-from ckboo.registry import Solver, checked_float, checked_int, register
+from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import NO_LIMIT, Stop
 from ckboo.threads import torch_threads
 from solvers.heuristic import NearestNHeuristic
 from solvers.heuristic_ls import SEARCH_STOP
-from solvers.ils import polish
+from solvers.ils import best_order, polish
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
 
@@ -113,7 +113,15 @@ class DqnGreedy(_CheckpointSolver):
     :func:`ckboo.rl.policy.augmented`) and keeps the best rollout: POMO's instance
     augmentation, greedy in each view. The default 1 is the paper's method. Measured on
     validation and per set in ``results/bench/dqn_augment.csv``
-    (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k."""
+    (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k.
+
+    ``reorder=True`` keeps the network's beams and puts them in an order no 2-opt or or-opt
+    move improves (:func:`solvers.ils.best_order`; with ``augment``, every view's rollout before
+    the best is kept). The set is the network's decision; the order of 25 points is a small
+    path problem that a local search settles in milliseconds, and the paper's MDP, which only
+    appends, cannot repair it: on validation the shipped checkpoint's 8.6 % gap to the best
+    known is 4.9 % with its own beams reordered. The row's ``extras['rollout_objective']`` is
+    the plain rollout's (the paper's method, ``reorder=False``)."""
 
     name = "dqn"
     role = "learned"
@@ -122,9 +130,14 @@ class DqnGreedy(_CheckpointSolver):
     headline = True
     training_dir = DEFAULT_CHECKPOINT.parent  # the shipped checkpoint's log (report Figure 4)
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, augment: int = 1) -> None:
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, augment: int = 1,
+                 reorder: bool = False) -> None:
         self.checkpoint = str(checkpoint)
         self.augment = checked_int(self.name, "augment", augment, 1, 1024)
+        if not isinstance(reorder, bool):
+            raise SolverParameterError(f"solver {self.name!r}: reorder must be true or false, "
+                                       f"got {reorder!r}")
+        self.reorder = reorder
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
@@ -137,19 +150,25 @@ class DqnGreedy(_CheckpointSolver):
         try:
             with torch_threads(INFERENCE_THREADS):
                 if self.augment == 1:
-                    seq = greedy_decode(net, [instance], deadline=deadline)[0]
+                    seqs = greedy_decode(net, [instance], deadline=deadline)
                 else:
                     try:
                         seqs = augmented_decode(net, instance, self.augment, deadline=deadline)
                     except ValueError:  # a view ran into a dead end: the paper's rollout alone
                         seqs = greedy_decode(net, [instance], deadline=deadline)
-                    totals = objective_of([instance] * len(seqs), seqs)
-                    seq = seqs[int(np.argmin(totals))]  # the first of equals: deterministic
-                    extras.update(augment=self.augment, identity_objective=float(totals[0]))
         except DecodeTimeout as exc:
             return _decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
             return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
+        if self.reorder:
+            extras["rollout_objective"] = evaluate(instance, seqs[0]).total
+            seqs = [best_order(instance, s, deadline) for s in seqs]
+        if self.augment > 1:
+            totals = objective_of([instance] * len(seqs), seqs)
+            seq = seqs[int(np.argmin(totals))]  # the first of equals: deterministic
+            extras.update(augment=self.augment, identity_objective=float(totals[0]))
+        else:
+            seq = seqs[0]
         return make_solution(instance, self.name, seq, status="feasible",
                              wall_time_s=time.perf_counter() - t0, seed=seed,
                              extras=_extras(instance, self.checkpoint, **extras))

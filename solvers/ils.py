@@ -17,7 +17,8 @@ accepted. When the instance does not return home, a dummy end node at distance 0
 node closes the tour, so that the same cycle moves serve open paths.
 
 :func:`polish` runs steps 2-3 on any given sequence: the ``heuristic-ls`` and ``dqn-search``
-solvers use it, and ``cpsat`` uses :func:`ils_sequence` for its warm start.
+solvers use it, and ``cpsat`` uses :func:`ils_sequence` for its warm start. :func:`best_order`
+runs the order moves alone (the set fixed): ``dqn``'s ``reorder``.
 """
 
 from __future__ import annotations
@@ -201,11 +202,14 @@ class TourState:
             self.seq = rest[:pos] + seg + rest[pos:]
         self.cost += delta
 
-    def descend(self, deadline: float | None = None) -> int:
-        """Best improvement until no move improves; returns the number of moves made."""
+    def descend(self, deadline: float | None = None, *, order_only: bool = False) -> int:
+        """Best improvement until no move improves; returns the number of moves made.
+        ``order_only`` keeps the set of beams and improves only their order (2-opt, or-opt)."""
         moves = 0
         while deadline is None or time.perf_counter() < deadline:
-            cands = [self.best_exchange(), self.best_two_opt(), self.best_or_opt()]
+            cands = [self.best_two_opt(), self.best_or_opt()]
+            if not order_only:
+                cands.insert(0, self.best_exchange())  # first: it wins ties, as it always has
             delta, move = min(cands, key=lambda c: c[0])
             if move[0] == "none" or delta >= -EPS:
                 break
@@ -253,6 +257,17 @@ def cheapest_insertion(instance: Instance) -> list[int] | None:
         st.selected[x] = True
         st.ssum = st.ssum + st.S[:, x]
     return st.seq
+
+
+def best_order(instance: Instance, sequence: Sequence[int], deadline: float | None = None
+               ) -> list[int]:
+    """The beams of ``sequence`` in an order that no 2-opt or or-opt move improves (the set is
+    kept, so the dose and spread terms are too; only travel can fall). A feasible order stays
+    feasible: a move over a forbidden edge costs infinity and is never taken. Deterministic.
+    The descent stops early at ``deadline`` (perf_counter seconds) with the best order so far."""
+    st = TourState(instance, sequence)
+    st.descend(deadline, order_only=True)
+    return list(st.seq)
 
 
 def _feasible_start(instance: Instance, tracker: Tracker) -> list[int]:

@@ -34,9 +34,11 @@ batch 32. Every ``eval_every_rounds`` rounds (and after pre-training) the greedy
 scored on the fixed 100 validation instances next to random (best, worst, mean of 50), the
 heuristic and the demonstrator, and on ``family_val_size`` in-family validation draws (their
 own seeds); the checkpoint with the best selection score, the mean ratio to the heuristic over
-both, is kept. Nothing held out (test, generalization suite, patients) is looked at during
-training. The checkpoint records the range of every domain descriptor over the instances it
-trained on (:mod:`ckboo.rl.domain`), which the solvers check. The budget is work (``rounds`` of
+both, is kept (with ``--reorder true`` the policy is scored as ``dqn`` with ``reorder=True``
+decodes it: its beams in a 2-opt/or-opt-optimal order). Nothing held out (test,
+generalization suite, patients) is looked at during training. The checkpoint records the range
+of every domain descriptor over the instances it trained on (:mod:`ckboo.rl.domain`), which
+the solvers check. The budget is work (``rounds`` of
 self-play after the ``pretrain_updates``), so the checkpoint does not depend on how fast or busy
 the machine is; ``minutes`` only caps the wall time. Outputs in ``--out``: best.pt,
 last.pt, train_log.csv, summary.json, training.png.
@@ -73,6 +75,7 @@ from ckboo.training.demonstrations import (
     margin_loss,
     set_margin_loss,
 )
+from solvers.ils import best_order
 
 
 @dataclass
@@ -121,6 +124,7 @@ class Args:
     threads: int = 2  # torch threads (1 leaves a core free: 2 beside a busy process run ~4x slower)
     # evaluation (validation only: test, generalization and patients stay held out)
     eval_every_rounds: int = 10
+    reorder: bool = False  # score the greedy policy as ``dqn`` with reorder=True decodes it
     val_size: int = 100
     family_val_size: int = 48
     train_seed_base: int = 10_000_000  # training rounds never collide with val/test seeds
@@ -247,7 +251,10 @@ def train(a: Args) -> dict:
     def evaluate_now() -> tuple[float, float]:
         """(validation mean objective, selection score: mean ratio to the heuristic)."""
         net.eval()
-        objs = objective_of(val + fam_val, greedy_decode(net, val + fam_val))
+        seqs = greedy_decode(net, val + fam_val)
+        if a.reorder:
+            seqs = [best_order(i, q) for i, q in zip(val + fam_val, seqs, strict=True)]
+        objs = objective_of(val + fam_val, seqs)
         net.train()
         return float(objs[:len(val)].mean()), ratio_to(objs, heur_ref)
 

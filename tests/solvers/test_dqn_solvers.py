@@ -50,6 +50,23 @@ def test_augmented_dqn_is_the_best_of_its_copies_and_never_worse_than_dqn(ckpt):
         make_solver("dqn", checkpoint=ckpt, augment=0)
 
 
+@pytest.mark.parametrize("augment", [1, 4])
+def test_reordered_dqn_keeps_the_networks_beams_and_never_travels_further(ckpt, augment):
+    inst = random_instance(8, GeneratorConfig(n_beam_nodes=60, n_beams=15))
+    plain = make_solver("dqn", checkpoint=ckpt, augment=augment).solve(inst, seed=0)
+    re = make_solver("dqn", checkpoint=ckpt, augment=augment, reorder=True).solve(inst, seed=0)
+    assert re.status == "feasible" and re.breakdown == evaluate(inst, re.sequence)
+    assert re.objective <= plain.objective + 1e-12
+    one = make_solver("dqn", checkpoint=ckpt).solve(inst, seed=0)
+    assert re.extras["rollout_objective"] == pytest.approx(one.objective, rel=1e-12)
+    if augment == 1:  # the set is the rollout's; only the order (so the travel) changes
+        assert sorted(re.sequence) == sorted(plain.sequence)
+        assert re.breakdown.dose == pytest.approx(plain.breakdown.dose)
+        assert re.breakdown.distance <= plain.breakdown.distance + 1e-12
+    with pytest.raises(ValueError, match="reorder"):
+        make_solver("dqn", checkpoint=ckpt, reorder="yes")
+
+
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     from ckboo.rl.checkpoint import CheckpointError
 
@@ -64,7 +81,8 @@ def test_wall_limit_counts_the_decoding():
 
     inst = random_instance(2, GeneratorConfig(n_beam_nodes=1000, n_beams=50))
     for name in ("dqn", "dqn-search"):
+        solver = make_solver(name)  # loading the checkpoint is not part of a solve
         t0 = time.perf_counter()
-        s = make_solver(name).solve(inst, Stop(time_limit_s=0.3), 0)
+        s = solver.solve(inst, Stop(time_limit_s=0.3), 0)
         assert time.perf_counter() - t0 <= 1.1 * 0.3 + 0.5
         assert s.status == "unknown" and "wall limit" in s.extras["reason"]

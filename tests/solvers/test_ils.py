@@ -6,7 +6,7 @@ from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.stop import Stop
-from solvers.ils import TourState, cheapest_insertion, polish
+from solvers.ils import TourState, best_order, cheapest_insertion, polish
 from tests.solvers.test_baselines import _with_forbidden
 
 
@@ -71,3 +71,24 @@ def test_ils_with_forbidden_edges_and_infeasible(tiny_data):
     tiny_data["forbidden"] = [[1, 2], [1, 3], [2, 3]]
     s = make_solver("ils").solve(Instance.from_dict(tiny_data), seed=0)
     assert s.status == "infeasible"
+
+
+@pytest.mark.parametrize("ret", [True, False])
+@pytest.mark.parametrize("frac", [0.0, 0.3])
+def test_best_order_keeps_the_set_and_reaches_an_order_optimum(ret, frac):
+    inst = random_instance(23, GeneratorConfig(n_beam_nodes=40, n_beams=12, return_home=ret))
+    if frac:
+        inst = _with_forbidden(inst, frac, seed=4)
+    start = list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence)
+    rng = np.random.default_rng(1)
+    shuffled = [int(x) for x in rng.permutation(start)]
+    if not evaluate(inst, shuffled).feasible:
+        shuffled = start
+    out = best_order(inst, shuffled)
+    assert sorted(out) == sorted(shuffled)  # the same beams
+    b, a = evaluate(inst, shuffled), evaluate(inst, out)
+    assert a.feasible and a.total <= b.total + 1e-12
+    assert a.dose == pytest.approx(b.dose) and a.spread == pytest.approx(b.spread)
+    st = TourState(inst, out)  # no order move improves it
+    assert st.best_two_opt()[1] == ("none",) and st.best_or_opt()[1] == ("none",)
+    assert best_order(inst, shuffled) == out  # deterministic

@@ -209,14 +209,14 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
-@pytest.mark.parametrize("insert", [False, True])
-def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, insert):
+@pytest.mark.parametrize("insert, reorder", [(False, True), (True, False)])
+def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, insert, reorder):
     from ckboo.training.train_dqn import Args, train
 
     s = train(Args(rounds=3, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=4,
                    updates_per_round=5, eval_every_rounds=2, val_size=4, family_val_size=3,
                    replay_rounds=4, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1,
-                   insert=insert))
+                   insert=insert, reorder=reorder))
     net, _ = load_checkpoint(tmp_path / "best.pt")
     assert net.cfg.insert is insert
     assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
