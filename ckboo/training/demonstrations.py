@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from ckboo.instance import Instance
 from ckboo.objective import evaluate
+from ckboo.rl.env import extended_distances, stack_instances
 
 
 @dataclass(frozen=True)
@@ -83,15 +84,6 @@ def _reinsertion(D: np.ndarray, tour: list[int], i: int) -> tuple[bool, float]:
     return False, float(-np.inf if np.isnan(gap) else gap)
 
 
-def _extended(instance: Instance) -> np.ndarray:
-    """The distances the insertion MDP uses, with the path's end as node n (0 from it)."""
-    n = instance.n_nodes
-    D = np.zeros((n + 1, n + 1))
-    D[:n, :n] = np.where(instance.allowed | np.eye(n, dtype=bool), instance.dist, np.inf)
-    D[:n, n] = D[:n, instance.home] if instance.return_home else 0.0
-    return D
-
-
 def insertion_order(instance: Instance, sequence: Sequence[int], max_expansions: int = 2000
                     ) -> list[int]:
     """An order of the beams of ``sequence`` from which the insertion MDP (each beam enters the
@@ -108,7 +100,7 @@ def insertion_order(instance: Instance, sequence: Sequence[int], max_expansions:
     the MDP can play (forbidden edges included). Measured on 384 training-family instances (12
     demonstration rounds, ILS at stall 3): 376 paths rebuilt exactly, +0.04 % in objective over
     all 384 on average; 40 of 40 validation paths of the stall-20 expert rebuilt exactly."""
-    D = _extended(instance)
+    D = extended_distances(stack_instances([instance]))[0].numpy()  # the MDP's very matrix
     seq = [int(v) for v in sequence]
     rank = {v: k for k, v in enumerate([instance.home, *seq, D.shape[0] - 1])}
     dead: set[frozenset[int]] = set()
