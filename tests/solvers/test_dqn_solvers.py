@@ -28,7 +28,7 @@ def test_dqn_solvers_return_feasible_sequences_of_any_size(ckpt, nodes, N):
 
 def test_search_and_polish_never_worse_than_their_starts(ckpt):
     inst = random_instance(4, GeneratorConfig(n_beam_nodes=50, n_beams=12))
-    greedy = make_solver("dqn", checkpoint=ckpt).solve(inst, seed=0)
+    greedy = make_solver("dqn", checkpoint=ckpt, reorder=False).solve(inst, seed=0)
     search = make_solver("dqn-search", checkpoint=ckpt).solve(inst, seed=0)
     assert search.objective <= search.extras["rollout_objective"] <= greedy.objective + 1e-12
     hls = make_solver("heuristic-ls").solve(inst, seed=0)
@@ -53,11 +53,11 @@ def test_augmented_dqn_is_the_best_of_its_copies_and_never_worse_than_dqn(ckpt):
 @pytest.mark.parametrize("augment", [1, 4])
 def test_reordered_dqn_keeps_the_networks_beams_and_never_travels_further(ckpt, augment):
     inst = random_instance(8, GeneratorConfig(n_beam_nodes=60, n_beams=15))
-    plain = make_solver("dqn", checkpoint=ckpt, augment=augment).solve(inst, seed=0)
+    plain = make_solver("dqn", checkpoint=ckpt, augment=augment, reorder=False).solve(inst, seed=0)
     re = make_solver("dqn", checkpoint=ckpt, augment=augment, reorder=True).solve(inst, seed=0)
     assert re.status == "feasible" and re.breakdown == evaluate(inst, re.sequence)
     assert re.objective <= plain.objective + 1e-12
-    one = make_solver("dqn", checkpoint=ckpt).solve(inst, seed=0)
+    one = make_solver("dqn", checkpoint=ckpt, reorder=False).solve(inst, seed=0)
     assert re.extras["rollout_objective"] == pytest.approx(one.objective, rel=1e-12)
     if augment == 1:  # the set is the rollout's; only the order (so the travel) changes
         assert sorted(re.sequence) == sorted(plain.sequence)
