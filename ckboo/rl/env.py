@@ -223,11 +223,13 @@ class State:
         cost, pos = ins.min(dim=2)
         return cost.clamp(min=0.0), pos
 
-    def step_costs(self) -> torch.Tensor:
-        """(B, n): the objective each candidate adds now (inf where not allowed)."""
+    def step_costs(self, insertion: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, n): the objective each candidate adds now (inf where not allowed). ``insertion``:
+        this state's ``insertion()[0]``, where the caller has it already."""
         d = self.d
         if self.tour is not None:
-            return self.insertion()[0] + d.score + self.spread_acc
+            ins = self.insertion()[0] if insertion is None else insertion
+            return ins + d.score + self.spread_acc
         ar = torch.arange(d.batch)
         cost = d.dist[ar, self.current] + d.score + self.spread_acc
         last = (self.t == d.n_beams - 1) & d.return_home
@@ -338,9 +340,7 @@ class BatchEnv:
         state = self.state()
         if self.insert:  # the insertion once: for the check, the reward and where it goes
             ins, pos = state.insertion()
-            cost = ins + self.d.score + self.spread_acc
-        else:
-            cost = state.step_costs()
+        cost = state.step_costs(ins if self.insert else None)
         if not bool((~self.selected[ar, action] & torch.isfinite(cost[ar, action])).all()):
             raise ValueError("an action picks a visited node or crosses a forbidden edge")
         last = self.t == self.d.n_beams - 1
