@@ -65,6 +65,9 @@ from ckboo.stop import Stop
 from solvers.dqn import DEFAULT_CHECKPOINT
 
 METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "ils", "random")
+# the plain rollout of the same dqn rows (the paper's decoding), read from their extras: no
+# extra solving, so the table shows the shipped decoding and the paper's side by side
+ROLLOUT = "dqn (rollout)"
 K_VALUES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02)
 AUGMENT_K = (1, 4, 8, 16, 32)
 AUGMENT_TARGET_GAP = 0.05
@@ -100,7 +103,15 @@ def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc:
         rows.append({"instance": job.instance.name, "method": job.method,
                      "objective": s.objective if s is not None and s.objective is not None else np.nan,
                      "time_s": out.exec_time_s, "warned": warned})
+        if job.method == "dqn" and s is not None and "rollout_objective" in s.extras:
+            rows.append({**rows[-1], "method": ROLLOUT, "objective": float(s.extras["rollout_objective"]),
+                         "time_s": np.nan})
     return pd.DataFrame(rows)
+
+
+def table_methods(df: pd.DataFrame) -> tuple[str, ...]:
+    """METHODS, and the dqn rows' plain rollout where they carry one."""
+    return METHODS + ((ROLLOUT,) if (df["method"] == ROLLOUT).any() else ())
 
 
 def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | None = None
@@ -117,7 +128,7 @@ def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | No
         ref = df.groupby("instance")["objective"].min()
         ref = pd.Series({k: min(v, best.get(k, np.inf)) for k, v in ref.items()})
         heur = df[df["method"] == "heuristic"].set_index("instance")["objective"]
-        for m in METHODS:
+        for m in table_methods(df):
             part = df[df["method"] == m].set_index("instance")
             gap = part["objective"] / ref[part.index] - 1.0
             out.append({"set": name, "method": m, "n_instances": len(part),
@@ -130,7 +141,7 @@ def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | No
                         "instances": relative(where), "instances_sha256": fingerprint(where)})
         row = {r["method"]: r for r in out if r["set"] == name}
         print(f"{name:<16} " + "  ".join(
-            f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in METHODS))
+            f"{m} {row[m]['mean_objective']:.3f} ({100 * row[m]['mean_gap']:+.1f}%)" for m in row))
     g = pd.DataFrame(out)
     g = merge_groups(BENCH / "generalization.csv", g, "set", "%.6g", keep_others=only is not None)
     plot(g, BENCH / "generalization.png")
@@ -142,11 +153,14 @@ def plot(g: pd.DataFrame, path: Path) -> None:
 
     names = list(dict.fromkeys(g["set"]))
     fig, ax = plt.subplots(figsize=(13, 4.8))
-    w = 0.8 / len(METHODS)
-    for k, m in enumerate(METHODS):
+    methods = table_methods(g)
+    w = 0.8 / len(methods)
+    for k, m in enumerate(methods):
         part = g[g["method"] == m].set_index("set").reindex(names)
-        ax.bar(np.arange(len(names)) + (k - len(METHODS) / 2 + 0.5) * w, 100 * part["mean_gap"], w,
-               label=m, color=method_color(m))
+        rollout = m == ROLLOUT  # dqn's colour, hatched: the same rows, the paper's decoding
+        ax.bar(np.arange(len(names)) + (k - len(methods) / 2 + 0.5) * w, 100 * part["mean_gap"], w,
+               label=m, color=method_color("dqn" if rollout else m), hatch="//" if rollout else None,
+               alpha=0.6 if rollout else 1.0)
     ax.axhline(5.0, color="k", lw=0.8, ls=":", label="5 % target (dqn)")
     ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right")
     ax.set_ylabel("mean gap to best known (%)")
@@ -167,6 +181,7 @@ def ksweep_part(ckpt: str, workers: int) -> pd.DataFrame:
         df = solve(items, specs(ckpt, methods=("dqn", "heuristic")), workers, f"K = {K}")
         piv = df.pivot(index="instance", columns="method", values="objective")
         rows.append({"K": K, "dqn": piv["dqn"].mean(), "heuristic": piv["heuristic"].mean(),
+                     "dqn_rollout": piv[ROLLOUT].mean() if ROLLOUT in piv else np.nan,
                      "dqn_wins": int((piv["dqn"] < piv["heuristic"] - 1e-9).sum()), "n": len(piv),
                      "dqn_warned": int(df[df["method"] == "dqn"]["warned"].sum())})
         print(f"K = {K:<6} dqn {rows[-1]['dqn']:.4f}  heuristic {rows[-1]['heuristic']:.4f}  "

@@ -15,6 +15,7 @@ lies outside (report.md lists them).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import time
 from functools import lru_cache
@@ -120,8 +121,13 @@ class DqnGreedy(_CheckpointSolver):
     the best is kept). The set is the network's decision; the order of 25 points is a small
     path problem that a local search settles in milliseconds, and the paper's MDP, which only
     appends, cannot repair it: on validation the shipped checkpoint's 8.6 % gap to the best
-    known is 4.9 % with its own beams reordered. The row's ``extras['rollout_objective']`` is
-    the plain rollout's (the paper's method, ``reorder=False``)."""
+    known is 4.9 % with its own beams reordered. The row's ``extras['rollout_objective']`` and
+    ``extras['rollout_sequence']`` are the plain rollout's (the paper's method,
+    ``reorder=False``), so it can be recomputed from the exported row.
+
+    A greedy walk that runs into a forbidden-edge dead end backtracks in the network's Q order
+    (:func:`ckboo.rl.policy.backtracking_decode`, a work budget); ``extras['backtracks']`` says
+    when it did."""
 
     name = "dqn"
     role = "learned"
@@ -141,27 +147,34 @@ class DqnGreedy(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_decode, objective_of
+        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_or_backtrack, objective_of
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
         deadline = stop.start(t0).deadline
         extras: dict[str, Any] = {"checkpoint": Path(self.checkpoint).name}
+        seqs: list[list[int]] | None = None
         try:
             with torch_threads(INFERENCE_THREADS):
-                if self.augment == 1:
-                    seqs = greedy_decode(net, [instance], deadline=deadline)
-                else:
-                    try:
+                if self.augment > 1:
+                    # a view that runs into a dead end drops the batch: the paper's rollout alone
+                    with contextlib.suppress(ValueError):
                         seqs = augmented_decode(net, instance, self.augment, deadline=deadline)
-                    except ValueError:  # a view ran into a dead end: the paper's rollout alone
-                        seqs = greedy_decode(net, [instance], deadline=deadline)
+                if seqs is None:
+                    seq, backtracks = greedy_or_backtrack(net, instance, deadline)
+                    if seq is None:
+                        return _dead_end(instance, self.name, t0, seed,
+                                         "greedy decoding ran into a forbidden-edge dead end and "
+                                         f"backtracking found no path within its budget ({backtracks} "
+                                         "backtracks)")
+                    seqs = [seq]
+                    if backtracks:
+                        extras["backtracks"] = backtracks
         except DecodeTimeout as exc:
             return _decode_timed_out(instance, self.name, t0, seed, exc)
-        except ValueError as exc:  # the greedy walk ran into a forbidden-edge dead end
-            return _dead_end(instance, self.name, t0, seed, f"greedy decoding: {exc}")
         if self.reorder:
             extras["rollout_objective"] = evaluate(instance, seqs[0]).total
+            extras["rollout_sequence"] = " ".join(map(str, seqs[0]))
             seqs = [best_order(instance, s, deadline) for s in seqs]
         if self.augment > 1:
             totals = objective_of([instance] * len(seqs), seqs)

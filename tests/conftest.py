@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 from pathlib import Path
 
@@ -54,6 +55,16 @@ def small_random() -> Instance:
 def write_json(path: Path, data: dict) -> Path:
     path.write_text(json.dumps(data), encoding="utf-8")
     return path
+
+
+def brute_force_feasible(inst: Instance) -> bool:
+    """Whether any ordered choice of beams makes an allowed path (small instances only)."""
+    a = inst.allowed
+    for sel in itertools.permutations(inst.beam_nodes.tolist(), inst.n_beams):
+        path = [inst.home, *sel] + ([inst.home] if inst.return_home else [])
+        if all(a[i, j] for i, j in itertools.pairwise(path)):
+            return True
+    return False
 
 
 def assert_table1_recomputable(df) -> None:

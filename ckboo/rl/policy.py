@@ -1,8 +1,10 @@
-"""Decoding with a trained Q-network: greedy (the paper) and sampled rollouts (dqn-search)."""
+"""Decoding with a trained Q-network: greedy (the paper), greedy with backtracking out of
+forbidden-edge dead ends, and sampled rollouts (dqn-search)."""
 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from collections import defaultdict
 from dataclasses import fields, replace
@@ -40,11 +42,16 @@ def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
     return rollout_tensors(net, stack_instances(insts), tau, generator, deadline)
 
 
+def decoding_env(net: QNetwork, data: InstanceTensors) -> BatchEnv:
+    """The MDP the network was trained on (its config says which), for decoding."""
+    return BatchEnv(data, reward_scale=net.cfg.reward_scale, insert=net.cfg.insert)
+
+
 @torch.no_grad()
 def rollout_tensors(net: QNetwork, data: InstanceTensors, tau: float = 0.0,
                     generator: torch.Generator | None = None, deadline: float | None = None
                     ) -> list[list[int]]:
-    env = BatchEnv(data, reward_scale=net.cfg.reward_scale, insert=net.cfg.insert)
+    env = decoding_env(net, data)
     bias = net.edge_bias(env.d)  # static per instance: computed once per rollout, not per step
     while not env.done:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -114,13 +121,75 @@ def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,
     return out
 
 
+BACKTRACK_EVALS_PER_BEAM = 20
+
+
+@torch.no_grad()
+def backtracking_decode(net: QNetwork, inst: Instance, evals_per_beam: int = BACKTRACK_EVALS_PER_BEAM,
+                        deadline: float | None = None) -> tuple[list[int] | None, int]:
+    """Greedy, but a forbidden-edge dead end sends it back to the latest step that still has an
+    allowed action it has not tried, taken in the network's own Q order (depth first).
+
+    Why: on an instance with forbidden edges the greedy walk can reach a state with no allowed
+    action although a path exists; the paper's decoding then has no answer at all. Where greedy
+    finishes, this returns the greedy rollout exactly (the first try at every step is the
+    argmax). Bounded by work, not a clock: at most ``evals_per_beam`` network evaluations per
+    beam, so the same instance gets the same answer on any machine; the wall limit is still
+    checked after every evaluation. Returns (sequence, backtracks); the sequence is None when
+    the budget ran out or every branch was tried (no path exists)."""
+    env = decoding_env(net, stack_instances([inst]))
+    bias = net.edge_bias(env.d)
+    budget = evals_per_beam * env.d.n_beams
+    untried: list[list[int]] = []  # per step taken: its allowed actions not tried yet, best first
+    evals = backtracks = 0
+    while not env.done:
+        if deadline is not None and time.perf_counter() >= deadline:
+            raise DecodeTimeout(f"wall limit reached after {env.t} of {env.d.n_beams} steps "
+                                f"({backtracks} backtracks)")
+        if evals >= budget:
+            return None, backtracks
+        q = net(env.state(), bias)[0]
+        evals += 1
+        order = [a for a in torch.argsort(q, descending=True, stable=True).tolist()
+                 if math.isfinite(q[a])]
+        if order:
+            untried.append(order[1:])
+            env.step(torch.tensor([order[0]]))
+            continue
+        while untried and not untried[-1]:
+            untried.pop()
+        if not untried:
+            return None, backtracks
+        depth = len(untried) - 1
+        replay = [*env.sequence[0, :depth].tolist(), untried[-1].pop(0)]
+        backtracks += 1
+        env.reset()
+        for a in replay:
+            env.step(torch.tensor([a]))
+    return env.paths()[0], backtracks
+
+
+def greedy_or_backtrack(net: QNetwork, inst: Instance, deadline: float | None = None
+                        ) -> tuple[list[int] | None, int]:
+    """The paper's greedy rollout; only where it runs into a dead end,
+    :func:`backtracking_decode` (so the common path stays one batched rollout)."""
+    try:
+        return greedy_decode(net, [inst], deadline=deadline)[0], 0
+    except ValueError:
+        return backtracking_decode(net, inst, deadline=deadline)
+
+
 def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int,
                   deadline: float | None = None) -> list[list[int]]:
     """The greedy trajectory plus k - 1 Boltzmann samples (one batch). The greedy one comes
-    first and must finish; samples cut short by the wall limit or by a forbidden-edge dead end
+    first and must finish (backtracking out of a dead end, :func:`greedy_or_backtrack`; ValueError
+    when that finds no path); samples cut short by the wall limit or by a forbidden-edge dead end
     (in any row of the batch) are dropped."""
     g = torch.Generator().manual_seed(int(seed))
-    seqs = rollout(net, [inst], 0.0, deadline=deadline)
+    greedy, _ = greedy_or_backtrack(net, inst, deadline)
+    if greedy is None:
+        raise ValueError("dead end: greedy decoding and its backtracking found no path")
+    seqs = [greedy]
     if k > 1:
         with contextlib.suppress(DecodeTimeout, ValueError):
             seqs += rollout(net, [inst] * (k - 1), tau, g, deadline=deadline)

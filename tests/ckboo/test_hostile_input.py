@@ -23,7 +23,7 @@ from ckboo.instance import MAX_NODES, Instance, InstanceError, load_instance, sa
 from ckboo.objective import evaluate
 from ckboo.paths import UnsafeOutputPath, output_file, safe_component
 from ckboo.registry import SolverParameterError, make_solver, solver_names
-from tests.conftest import tiny_dict, write_json
+from tests.conftest import brute_force_feasible, tiny_dict, write_json
 
 SOLVERS = [n for n in solver_names() if n != "clinical"]
 
@@ -187,15 +187,6 @@ def test_bipartite_graph_with_an_odd_tour_is_infeasible_for_every_solver(base30)
     assert make_solver("heuristic").solve(even).status == "feasible"
 
 
-def _brute_force_feasible(inst: Instance) -> bool:
-    a = inst.allowed
-    for sel in itertools.permutations(inst.beam_nodes.tolist(), inst.n_beams):
-        path = [inst.home, *sel] + ([inst.home] if inst.return_home else [])
-        if all(a[i, j] for i, j in itertools.pairwise(path)):
-            return True
-    return False
-
-
 def test_infeasibility_proofs_are_sound_against_brute_force():
     """Over many random forbidden-edge graphs on 7 nodes: a reason is given only when brute force
     finds no sequence (soundness), and each check fires at least once."""
@@ -216,7 +207,7 @@ def test_infeasibility_proofs_are_sound_against_brute_force():
         inst = Instance.from_dict(d)
         reason = infeasibility_reason(inst.allowed, inst.home, inst.n_beams, inst.return_home)
         if reason:
-            assert not _brute_force_feasible(inst), (reason, d["forbidden"], d["n_beams"])
+            assert not brute_force_feasible(inst), (reason, d["forbidden"], d["n_beams"])
             fired |= {w for w in ("reachable", "fewer than two", "two or more", "bipartite")
                       if w in reason}
     assert len(fired) >= 3, fired

@@ -59,6 +59,10 @@ def test_reordered_dqn_keeps_the_networks_beams_and_never_travels_further(ckpt, 
     assert re.objective <= plain.objective + 1e-12
     one = make_solver("dqn", checkpoint=ckpt, reorder=False).solve(inst, seed=0)
     assert re.extras["rollout_objective"] == pytest.approx(one.objective, rel=1e-12)
+    # the plain rollout is recomputable from the exported row, not only stated
+    rollout = [int(v) for v in re.extras["rollout_sequence"].split()]
+    assert evaluate(inst, rollout).total == re.extras["rollout_objective"]
+    assert tuple(rollout) == one.sequence
     if augment == 1:  # the set is the rollout's; only the order (so the travel) changes
         assert sorted(re.sequence) == sorted(plain.sequence)
         assert re.breakdown.dose == pytest.approx(plain.breakdown.dose)

@@ -1,11 +1,15 @@
 """The RL groundwork: environment returns, masking, replay sampling, checkpoints, training."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
 
 import solvers  # noqa: F401
+from ckboo.fuzz import TINY
 from ckboo.generator import GeneratorConfig, random_instance
+from ckboo.instance import Instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -14,6 +18,7 @@ from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, sample_decode
 from ckboo.rl.replay import PrioritizedReplay, SumTree
 from ckboo.stop import Stop
+from tests.conftest import brute_force_feasible
 
 SMALL = ModelConfig(dim=16, heads=2, layers=1, ffn=32)
 
@@ -318,3 +323,73 @@ def test_margin_loss_training_imitates_the_expert():
         loss.backward()
         opt.step()
     assert agreement() >= 0.9 > before
+
+
+def _ring_with_forbidden_edges(rng: np.random.Generator, n: int = 7) -> Instance:
+    """A small node set with a random forbidden-edge graph: greedy walks often dead-end here."""
+    ang = np.linspace(0, 2 * np.pi, n - 1, endpoint=False)
+    coords = [[0.0, 0.0, 2.0]] + [[float(np.cos(t)), float(np.sin(t)), 0.1 * i] for i, t in enumerate(ang)]
+    pairs = list(itertools.combinations(range(n), 2))
+    keep = rng.random(len(pairs)) < rng.uniform(0.2, 0.6)
+    return Instance.from_dict({
+        **TINY, "coords_mm": coords, "n_beams": int(rng.integers(3, n)),
+        "dose": {s: [0.0, *rng.uniform(0.5, 3.0, n - 1).tolist()] for s in TINY["dose"]},
+        "forbidden": [list(p) for p, f in zip(pairs, keep, strict=True) if f],
+        "return_home": bool(rng.integers(2)), "clinical_order": list(range(1, n))})
+
+
+def test_backtracking_decode_is_greedy_where_greedy_finishes():
+    from ckboo.rl.policy import backtracking_decode, greedy_or_backtrack
+
+    torch.manual_seed(0)
+    net = QNetwork(SMALL)
+    for s in range(3):
+        inst = random_instance(s, GeneratorConfig(n_beam_nodes=30, n_beams=8))
+        greedy = greedy_decode(net, [inst])[0]
+        assert backtracking_decode(net, inst) == (greedy, 0)
+        assert greedy_or_backtrack(net, inst) == (greedy, 0)
+
+
+def test_backtracking_decode_finds_a_path_exactly_when_one_exists():
+    """Against brute force on random forbidden-edge graphs: with a budget large enough to try
+    every branch, a path whenever one exists and None when none does; greedy dead-ends on some."""
+    from ckboo.rl.policy import backtracking_decode, greedy_or_backtrack
+
+    torch.manual_seed(0)
+    net = QNetwork(SMALL)
+    rng = np.random.default_rng(1)
+    greedy_dead_ends = rescued = infeasible = 0
+    for _ in range(60):
+        inst = _ring_with_forbidden_edges(rng)
+        exists = brute_force_feasible(inst)
+        seq, backtracks = backtracking_decode(net, inst, evals_per_beam=10_000)
+        assert (seq is not None) == exists
+        if seq is not None:
+            assert evaluate(inst, seq).feasible and len(seq) == inst.n_beams
+        else:
+            infeasible += 1
+        try:
+            greedy_decode(net, [inst])
+        except ValueError:
+            greedy_dead_ends += 1
+            if exists:
+                rescued += 1
+                assert backtracks > 0 and greedy_or_backtrack(net, inst) == (seq, backtracks)
+    assert rescued >= 3 and infeasible >= 3, (greedy_dead_ends, rescued, infeasible)
+
+
+def test_backtracking_decode_stops_at_its_work_budget_and_honors_the_wall_limit():
+    from ckboo.rl.policy import DecodeTimeout, backtracking_decode
+
+    torch.manual_seed(0)
+    net = QNetwork(SMALL)
+    rng = np.random.default_rng(1)
+    while True:  # an instance that needs backtracking
+        inst = _ring_with_forbidden_edges(rng)
+        seq, backtracks = backtracking_decode(net, inst, evals_per_beam=10_000)
+        if seq is not None and backtracks > 0:
+            break
+    # one evaluation per beam is exactly the greedy walk's: it cannot step back and still finish
+    assert backtracking_decode(net, inst, evals_per_beam=1)[0] is None
+    with pytest.raises(DecodeTimeout):
+        backtracking_decode(net, inst, deadline=0.0)
