@@ -11,12 +11,21 @@ benchmark, ``sweeps/exact600.toml``). Writes ``instances/<set>/best_known.csv`` 
 objective, method, sequence, bound, bound_method) atomically; every objective recomputes from its
 sequence with the shared evaluator, and ``bound`` is the best certified lower bound known: CP-SAT's
 or the one every table reports (:func:`ckboo.lp_bounds.reporting_bound`), as ``bound_method`` says.
+
+``--reuse`` keeps the ILS rows of the existing ``best_known.csv`` that are current (their sequence
+gives their objective on today's file, :func:`ckboo.fingerprint.reevaluates`) and were made with
+the same stopping rule, and runs ILS only for the others (an instance whose row CP-SAT had taken
+over, or a changed file). Why: the ILS part of a 100-instance set is 40-45 minutes on two cores,
+and folding in a new exact benchmark, the usual reason to rerun, needs none of it again. The
+result is the same file a fresh run gives, because the ILS rows are work-budget results (the
+same sequence on any machine); bounds are taken afresh either way.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
@@ -25,6 +34,7 @@ from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
 from ckboo.fingerprint import reevaluates
 from ckboo.harness import SolverSpec, load_all, make_jobs, run
+from ckboo.instance import Instance
 from ckboo.jobstore import JobStore
 from ckboo.lp_bounds import reporting_bound
 from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
@@ -40,32 +50,54 @@ def main() -> None:
                         "'generalization' runs every family of the suite")
     p.add_argument("--stall", type=int, default=1000)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--reuse", action="store_true",
+                   help="keep the current ILS rows of the existing best_known.csv (same stall)")
     a = p.parse_args()
     if a.set == "generalization":
         for family in sorted(d.name for d in (INSTANCES_DIR / "generalization").iterdir() if d.is_dir()):
-            best_known(f"generalization/{family}", a.stall, a.workers)
+            best_known(f"generalization/{family}", a.stall, a.workers, a.reuse)
     else:
-        best_known(a.set, a.stall, a.workers)
+        best_known(a.set, a.stall, a.workers, a.reuse)
 
 
-def best_known(which: str, stall: int, workers: int) -> None:
+def reusable_ils_rows(csv: Path, by_name: dict[str, Instance], method: str) -> dict[str, dict]:
+    """The rows of an existing best_known.csv made by ``method`` (the ILS label) that still give
+    their objective on the instance files of today: instance name -> row."""
+    if not csv.is_file():
+        return {}
+    out = {}
+    for r in pd.read_csv(csv, keep_default_na=False).to_dict("records"):
+        inst = by_name.get(str(r["instance"]))
+        if r["method"] == method and inst is not None and reevaluates(inst, r["sequence"], r["objective"]):
+            out[str(r["instance"])] = {"instance": str(r["instance"]), "objective": float(r["objective"]),
+                                       "method": method, "sequence": str(r["sequence"]), "bound": math.nan}
+    return out
+
+
+def best_known(which: str, stall: int, workers: int, reuse: bool = False) -> None:
     folder = INSTANCES_DIR / which
     files = sorted(folder.glob("*.json"))
     if not files:
         raise SystemExit(f"best_known: no instance files in {folder}")
     items = load_all(files)
-    stop = Stop(max_stall=stall, max_iterations=20 * stall)
-    jobs = make_jobs(items, [SolverSpec("ils", stops=(stop,))], [0])
-    store = JobStore(REPO_ROOT / "runs" / f"best_known_{which.replace('/', '_')}")  # resumable; not in git
-    res = run(jobs, make_executor(workers), store=store, desc=f"best known ({which})")
-    rows = []
-    for job, out in res.pairs():
-        s = out.solution
-        rows.append({"instance": job.instance.name, "objective": s.objective,
-                     "method": f"ils ({stop.label()})", "sequence": " ".join(map(str, s.sequence)),
-                     "bound": math.nan})
-    df = pd.DataFrame(rows).set_index("instance")
     by_name = {it.instance.name: it.instance for it in items}
+    stop = Stop(max_stall=stall, max_iterations=20 * stall)
+    method = f"ils ({stop.label()})"
+    reused = reusable_ils_rows(folder / "best_known.csv", by_name, method) if reuse else {}
+    if reuse:
+        print(f"{which}: {len(reused)} of {len(items)} ILS rows reused from best_known.csv")
+    rows = list(reused.values())
+    todo = [it for it in items if it.instance.name not in reused]
+    if todo:
+        jobs = make_jobs(todo, [SolverSpec("ils", stops=(stop,))], [0])
+        # resumable; not in git
+        store = JobStore(REPO_ROOT / "runs" / f"best_known_{which.replace('/', '_')}")
+        res = run(jobs, make_executor(workers), store=store, desc=f"best known ({which})")
+        for job, out in res.pairs():
+            s = out.solution
+            rows.append({"instance": job.instance.name, "objective": s.objective, "method": method,
+                         "sequence": " ".join(map(str, s.sequence)), "bound": math.nan})
+    df = pd.DataFrame(rows).set_index("instance").sort_index()
     if EXACT_TABLE.is_file():
         ex = pd.read_csv(EXACT_TABLE, keep_default_na=False, na_values=[""])
         ex = ex[(ex["solver"] == "cpsat") & (ex["sequence"] != "") & ex["instance"].isin(df.index)]

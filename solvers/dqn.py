@@ -116,8 +116,9 @@ class DqnGreedy(_CheckpointSolver):
     validation and per set in ``results/bench/dqn_augment.csv``
     (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k.
 
-    ``reorder=True`` keeps the network's beams and puts them in an order no 2-opt or or-opt
-    move improves (:func:`solvers.ils.best_order`; with ``augment``, every view's rollout before
+    ``reorder=True`` (the default since the checkpoint was retrained on the final pool with
+    ``train_dqn --reorder true``) keeps the network's beams and puts them in an order no 2-opt
+    or or-opt move improves (:func:`solvers.ils.best_order`; with ``augment``, every view's rollout before
     the best is kept). The set is the network's decision; the order of 25 points is a small
     path problem that a local search settles in milliseconds, and the paper's MDP, which only
     appends, cannot repair it: on validation the shipped checkpoint's 8.6 % gap to the best
@@ -137,7 +138,7 @@ class DqnGreedy(_CheckpointSolver):
     training_dir = DEFAULT_CHECKPOINT.parent  # the shipped checkpoint's log (report Figure 4)
 
     def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, augment: int = 1,
-                 reorder: bool = False) -> None:
+                 reorder: bool = True) -> None:
         self.checkpoint = str(checkpoint)
         self.augment = checked_int(self.name, "augment", augment, 1, 1024)
         if not isinstance(reorder, bool):

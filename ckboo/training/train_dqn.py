@@ -34,8 +34,8 @@ batch 32. Every ``eval_every_rounds`` rounds (and after pre-training) the greedy
 scored on the fixed 100 validation instances next to random (best, worst, mean of 50), the
 heuristic and the demonstrator, and on ``family_val_size`` in-family validation draws (their
 own seeds); the checkpoint with the best selection score, the mean ratio to the heuristic over
-both, is kept (with ``--reorder true`` the policy is scored as ``dqn`` with ``reorder=True``
-decodes it: its beams in a 2-opt/or-opt-optimal order). Nothing held out (test,
+both, is kept (the policy is scored as ``dqn`` decodes it by default, ``reorder=True``: its
+beams in a 2-opt/or-opt-optimal order; ``--reorder false`` scores the plain rollout). Nothing held out (test,
 generalization suite, patients) is looked at during training. The checkpoint records the range
 of every domain descriptor over the instances it trained on (:mod:`ckboo.rl.domain`), which
 the solvers check. The budget is work (``rounds`` of
@@ -82,7 +82,7 @@ from solvers.ils import best_order
 class Args:
     seed: int = 0
     rounds: int = 150  # the work budget: self-play rounds (schedules anneal over it); ~30 min here
-    minutes: float = 90.0  # wall-clock cap (safety only: a run stopped by it says so)
+    minutes: float = 180.0  # wall-clock cap (safety only: a run stopped by it says so); issue 12's 3 h
     out: str = "runs/dqn"
     resume: str = ""
     # model (dim 64 rather than the paper's 128: 2.2x faster on 2 cores, see the README)
@@ -124,7 +124,7 @@ class Args:
     threads: int = 2  # torch threads (1 leaves a core free: 2 beside a busy process run ~4x slower)
     # evaluation (validation only: test, generalization and patients stay held out)
     eval_every_rounds: int = 10
-    reorder: bool = False  # score the greedy policy as ``dqn`` with reorder=True decodes it
+    reorder: bool = True  # score the greedy policy as ``dqn`` decodes it (reorder=True, its default)
     val_size: int = 100
     family_val_size: int = 48
     train_seed_base: int = 10_000_000  # training rounds never collide with val/test seeds
