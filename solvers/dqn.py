@@ -121,8 +121,9 @@ class DqnGreedy(_CheckpointSolver):
     or or-opt move improves (:func:`solvers.ils.best_order`; with ``augment``, every view's rollout before
     the best is kept). The set is the network's decision; the order of 25 points is a small
     path problem that a local search settles in milliseconds, and the paper's MDP, which only
-    appends, cannot repair it: on validation the shipped checkpoint's 8.6 % gap to the best
-    known is 4.9 % with its own beams reordered. The row's ``extras['rollout_objective']`` and
+    appends, cannot repair it: on validation the shipped checkpoint's plain rollout is 10.4 %
+    above the best known, its own beams reordered 5.2 % (the previous checkpoint: 8.6 % and
+    4.9 %; ``solvers/checkpoints/README.md``). The row's ``extras['rollout_objective']`` and
     ``extras['rollout_sequence']`` are the plain rollout's (the paper's method,
     ``reorder=False``), so it can be recomputed from the exported row.
 
