@@ -16,9 +16,10 @@ or the one every table reports (:func:`ckboo.lp_bounds.reporting_bound`), as ``b
 gives their objective on today's file, :func:`ckboo.fingerprint.reevaluates`) and were made with
 the same stopping rule, and runs ILS only for the others (an instance whose row CP-SAT had taken
 over, or a changed file). Why: the ILS part of a 100-instance set is 40-45 minutes on two cores,
-and folding in a new exact benchmark, the usual reason to rerun, needs none of it again. The
-result is the same file a fresh run gives, because the ILS rows are work-budget results (the
-same sequence on any machine); bounds are taken afresh either way.
+and folding in a new exact benchmark, the usual reason to rerun, needs none of it again. While
+``solvers/ils.py`` is unchanged the result is the file a fresh run gives (ILS's rows are
+work-budget results: the same sequence on any machine); after a change to it, the reused rows
+are still valid best-known sequences, from the earlier ILS. Bounds are taken afresh either way.
 """
 
 from __future__ import annotations
