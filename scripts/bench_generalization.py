@@ -26,8 +26,9 @@ validation among 1, 4, 8, 16, 32: the smallest whose mean gap to the best known 
 -> ``results/bench/dqn_augment.csv``.
 
 ``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
-one busy-loop process beside it, at the solver's one thread and at torch's default.
--> ``results/bench/dqn_threads.csv``.
+one busy-loop process beside it: the network's greedy rollout at the solver's one thread and at
+torch's default, and the whole ``dqn`` solve a user calls (rollout, backtracking where needed and
+the reorder, at the solver's own thread setting). -> ``results/bench/dqn_threads.csv``.
 
 Jobs go through the one runner with a job store under ``results/bench/generalization/jobs``
 (not in git), so a rerun computes only what changed. ``--sets a,b`` reruns the families and
@@ -281,30 +282,37 @@ def threads_part(ckpt: str) -> pd.DataFrame:
     from ckboo.instance import load_instance
     from ckboo.rl.policy import greedy_decode
     from ckboo.threads import torch_threads
-    from solvers.dqn import INFERENCE_THREADS, _network
+    from solvers.dqn import INFERENCE_THREADS, DqnGreedy, _network
 
     net = _network(ckpt)
+    solver = DqnGreedy(ckpt)
     insts = [load_instance(p) for p in instance_files(sets()["validation"])[:20]]
     default = torch.get_num_threads()
 
-    def median_time(threads: int) -> float:
+    def median_time(run, threads: int) -> float:
         with torch_threads(threads):
-            greedy_decode(net, insts[:1])  # warm-up
+            run(insts[0])  # warm-up
             ts = []
             for inst in insts:
                 t0 = time.perf_counter()
-                greedy_decode(net, [inst])
+                run(inst)
                 ts.append(time.perf_counter() - t0)
         return float(np.median(ts))
 
+    counts = sorted({INFERENCE_THREADS, default})
+    timed = [("greedy rollout", lambda inst: greedy_decode(net, [inst]), counts),
+             # the solver sets its own thread count inside solve: the caller's setting is moot
+             ("dqn solve", solver.solve, [INFERENCE_THREADS])]
     rows = []
     for load in ("idle", "one busy-loop process"):
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
         try:
             time.sleep(0.5 if hog else 0.0)
-            for threads in sorted({INFERENCE_THREADS, default}):
-                rows.append({"load": load, "torch_threads": threads, "median_s": median_time(threads)})
-                print(f"greedy inference, {load}, {threads} thread(s): median {rows[-1]['median_s']:.4f} s")
+            for what, fn, counts in timed:
+                for threads in counts:
+                    rows.append({"load": load, "what": what, "torch_threads": threads,
+                                 "median_s": median_time(fn, threads)})
+                    print(f"{what}, {load}, {threads} thread(s): median {rows[-1]['median_s']:.4f} s")
         finally:
             if hog:
                 hog.kill()
