@@ -6,6 +6,7 @@ being shown as current."""
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from pathlib import Path
 
 import pandas as pd
@@ -53,18 +54,27 @@ def reevaluates(instance: Instance, sequence: str, objective: float) -> bool:
     return abs(here - float(objective)) <= 1e-9 * max(1.0, abs(float(objective)))
 
 
-def current_best_known(csv: Path) -> dict[str, float]:
+def current_rows(csv: Path, instances: Mapping[str, Instance] | None = None) -> list[dict]:
     """The rows of a ``best_known.csv`` (``scripts/best_known.py``) whose sequence still gives
-    their objective on the instance file beside it: instance name -> objective. Rows made on an
-    earlier version of a file are left out, so no gap is ever measured against them."""
+    their objective on today's instance: ``instances[name]``, else the file beside the csv. Rows
+    made on an earlier version of a file are left out, so nothing is ever measured against
+    them or reused from them."""
     if not csv.is_file():
-        return {}
-    out = {}
-    for r in pd.read_csv(csv, keep_default_na=False).itertuples():
-        f = csv.parent / f"{r.instance}.json"
-        if f.is_file() and reevaluates(load_instance(f), r.sequence, r.objective):
-            out[str(r.instance)] = float(r.objective)
+        return []
+    out = []
+    for r in pd.read_csv(csv, keep_default_na=False).to_dict("records"):
+        name = str(r["instance"])
+        inst = instances.get(name) if instances is not None else None
+        if inst is None and instances is None and (csv.parent / f"{name}.json").is_file():
+            inst = load_instance(csv.parent / f"{name}.json")
+        if inst is not None and reevaluates(inst, r["sequence"], r["objective"]):
+            out.append(r)
     return out
+
+
+def current_best_known(csv: Path) -> dict[str, float]:
+    """:func:`current_rows` of a ``best_known.csv``: instance name -> objective."""
+    return {str(r["instance"]): float(r["objective"]) for r in current_rows(csv)}
 
 
 def table1_best_known(table1: Path, files: list[Path]) -> dict[str, float]:

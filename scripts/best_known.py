@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import make_executor
-from ckboo.fingerprint import reevaluates
+from ckboo.fingerprint import current_rows, reevaluates
 from ckboo.harness import SolverSpec, load_all, make_jobs, run
 from ckboo.instance import Instance
 from ckboo.jobstore import JobStore
@@ -62,17 +62,11 @@ def main() -> None:
 
 
 def reusable_ils_rows(csv: Path, by_name: dict[str, Instance], method: str) -> dict[str, dict]:
-    """The rows of an existing best_known.csv made by ``method`` (the ILS label) that still give
-    their objective on the instance files of today: instance name -> row."""
-    if not csv.is_file():
-        return {}
-    out = {}
-    for r in pd.read_csv(csv, keep_default_na=False).to_dict("records"):
-        inst = by_name.get(str(r["instance"]))
-        if r["method"] == method and inst is not None and reevaluates(inst, r["sequence"], r["objective"]):
-            out[str(r["instance"])] = {"instance": str(r["instance"]), "objective": float(r["objective"]),
-                                       "method": method, "sequence": str(r["sequence"]), "bound": math.nan}
-    return out
+    """The current rows of an existing best_known.csv (:func:`ckboo.fingerprint.current_rows`)
+    made by ``method`` (the ILS label): instance name -> row."""
+    return {str(r["instance"]): {"instance": str(r["instance"]), "objective": float(r["objective"]),
+                                 "method": method, "sequence": str(r["sequence"]), "bound": math.nan}
+            for r in current_rows(csv, by_name) if r["method"] == method}
 
 
 def best_known(which: str, stall: int, workers: int, reuse: bool = False) -> None:

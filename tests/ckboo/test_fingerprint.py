@@ -39,7 +39,7 @@ def test_a_row_reevaluates_only_on_the_instance_it_was_made_on():
 
 
 def test_best_known_rows_count_only_for_the_files_they_were_made_on(tmp_path):
-    from ckboo.fingerprint import current_best_known
+    from ckboo.fingerprint import current_best_known, current_rows
     from ckboo.generator import GeneratorConfig, random_instance
     from ckboo.instance import save_instance
     from ckboo.objective import evaluate
@@ -56,6 +56,9 @@ def test_best_known_rows_count_only_for_the_files_they_were_made_on(tmp_path):
     known = current_best_known(tmp_path / "best_known.csv")
     assert list(known) == ["val-001"]
     assert current_best_known(tmp_path / "missing.csv") == {}
+    # with the instances given (best_known.py --reuse): those decide, not the files beside
+    given = {"val-002": random_instance(2, cfg).with_changes(name="val-002")}
+    assert [r["instance"] for r in current_rows(tmp_path / "best_known.csv", given)] == ["val-002"]
 
 
 def test_table1_best_known_takes_the_best_current_row_and_never_the_clinical_plan(tmp_path):
