@@ -182,6 +182,7 @@ def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
         if it.error:
             print(f"compare.py: error: {it.error}", file=sys.stderr)
     store = JobStore(out)
+    store.remove_partial_writes()  # a killed run's half-done writes; we hold the folder's lock
     if args.fresh:
         n = store.clear()
         if n:

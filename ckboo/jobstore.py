@@ -118,6 +118,17 @@ class JobStore:
         rec = outcome_to_record(job, outcome)
         return write_text_atomic(self.path(job), json.dumps(rec, sort_keys=True) + "\n")
 
+    def remove_partial_writes(self) -> int:
+        """Remove the temporary files of writes that a killed run left half done (kill -9 between
+        the write and the rename: never a partial ``.json``, but its ``.tmp`` stays); returns how
+        many. Only under the folder's :class:`RunLock`, when no other run can be writing."""
+        n = 0
+        if self.dir.is_dir():
+            for p in self.dir.glob(".*.json.*.tmp"):
+                p.unlink(missing_ok=True)
+                n += 1
+        return n
+
     def clear(self) -> int:
         """Remove every stored job (``--fresh``); returns how many."""
         n = 0

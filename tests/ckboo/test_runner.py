@@ -66,10 +66,14 @@ def test_kill_9_then_resume_recomputes_nothing_finished(inst_dir, tmp_path):
     proc.kill()  # SIGKILL: no cleanup of any kind
     proc.wait()
     stored = len(list((out / "jobs").glob("*.json")))
-    assert 3 <= stored < 12 and not list((out / "jobs").glob(".*.tmp"))
+    # a write the kill cut short may leave its .tmp (nothing survives SIGKILL to remove it), but
+    # never a partial .json: every stored job reads back whole
+    assert 3 <= stored < 12
+    assert all(json.loads(f.read_text())["status"] == "feasible" for f in (out / "jobs").glob("*.json"))
     done = subprocess.run([sys.executable, "compare.py", *args, "--out", str(out), "--no-progress"],
                           cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    assert not list((out / "jobs").glob(".*.tmp"))  # the resumed run removed any it found
     assert f"{12 - stored} jobs solved, {stored} read back" in done.stdout
     pd.testing.assert_frame_equal(_table(out), _table(ref))
     assert_table1_recomputable(pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""]))
@@ -269,3 +273,16 @@ def test_code_version_follows_each_solvers_own_imports():
     for shared in ("ckboo/objective.py", "ckboo/instance.py", "ckboo/jobs.py", "solvers/__init__.py"):
         assert shared in cpsat and shared in heur and shared in dqn
     assert len({code_version(n) for n in ("cpsat", "heuristic", "dqn")}) == 3
+
+
+def test_resume_removes_half_done_writes_and_keeps_the_jobs(tmp_path):
+    from ckboo.jobstore import JobStore
+
+    jobs = tmp_path / "jobs"
+    jobs.mkdir()
+    (jobs / "0a1b.json").write_text("{}\n")
+    (jobs / ".0a1b.json.x7k2q9.tmp").write_text('{"key": "0a')  # a write cut short by kill -9
+    (jobs / ".other-file.tmp").write_text("not the store's")
+    assert JobStore(tmp_path).remove_partial_writes() == 1
+    assert sorted(p.name for p in jobs.iterdir()) == [".other-file.tmp", "0a1b.json"]
+    assert JobStore(tmp_path / "absent").remove_partial_writes() == 0
