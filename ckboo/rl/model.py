@@ -102,9 +102,11 @@ class QNetwork(nn.Module):
         return self.head[1:](z).squeeze(-1)
 
     def edge_bias(self, d) -> torch.Tensor:
-        """(B, heads, n, n) attention bias from the instance's edges (static: a rollout reuses it)."""
+        """(B, heads, n, n) attention bias from the instance's edges (static: a rollout reuses it).
+        Made contiguous once here: the attention kernel copies a strided mask on every call,
+        which was a tenth of a greedy rollout's time (the same values either way)."""
         dist = torch.nan_to_num(d.dist.float(), posinf=2.0).clamp(max=2.0)
-        return self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2)
+        return self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2).contiguous()
 
     def forward(self, env: State, bias: torch.Tensor | None = None) -> torch.Tensor:
         """Q-values (B, n) of the states; -inf on masked actions."""

@@ -189,6 +189,19 @@ def test_network_handles_any_size_and_starts_greedy():
     assert int(q.argmax()) == int(torch.where(env.action_mask(), cost, torch.inf).argmin())
 
 
+def test_the_reused_edge_bias_is_contiguous_and_gives_the_same_q_values():
+    net = QNetwork(SMALL)
+    env = BatchEnv(stack_instances([random_instance(2, GeneratorConfig(n_beam_nodes=30, n_beams=6))]))
+    bias = net.edge_bias(env.d)
+    assert bias.is_contiguous()
+    # the layout edge_bias had before: the same values, strided (B, n, n, heads) -> (B, heads, n, n)
+    dist = torch.nan_to_num(env.d.dist.float(), posinf=2.0).clamp(max=2.0)
+    strided = net.edge(torch.stack([dist, env.d.cos], dim=-1)).permute(0, 3, 1, 2)
+    assert not strided.is_contiguous()
+    with torch.no_grad():
+        assert torch.equal(net(env.state(), bias), net(env.state(), strided))
+
+
 def test_sampled_decoding_is_seeded():
     net = QNetwork(SMALL)
     inst = random_instance(2, GeneratorConfig(n_beam_nodes=30, n_beams=6))
