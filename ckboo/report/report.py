@@ -86,6 +86,24 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_identity(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str]:
+    """Family / model / stepping and the widest SIMD the CPU offers. Why: a virtual machine may
+    show only "AMD EPYC" as its model, and numpy's and scipy's floating-point kernels depend on
+    the SIMD width. Two main runs of the same code with the same library versions, on two days,
+    gave the same objective and sequence for every solver (work budgets) but Table 2 metrics up
+    to 1.1 % apart (the iteration-capped L-BFGS-B of the FMO amplifies rounding differences);
+    with the CPU recorded, such a difference can be traced to the host."""
+    try:
+        block = cpuinfo.read_text().split("\n\n", 1)[0]
+    except OSError:
+        return {}
+    fields = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in block.splitlines())}
+    flags = set(fields.get("flags", "").split())
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    ident = "/".join(fields.get(k, "?") for k in ("cpu family", "model", "stepping"))
+    return {"family_model_stepping": ident, "simd": simd}
+
+
 def git_state(out_dir: Path | None = None) -> dict[str, Any]:
     """Commit and whether tracked files differ from it, the output folder aside (a run
     rewrites the tracked results/ itself)."""
@@ -115,7 +133,7 @@ def run_info(*, argv: Sequence[str], seeds: Sequence[int], budgets: Mapping[str,
     return {"format": RUN_MARKER, "command": " ".join(["python compare.py", *argv]),
             "seeds": list(seeds), "budgets": {k: dict(v) for k, v in budgets.items()},
             "execution": dict(execution or {}), "fmo": fmo, "git": git_state(out_dir), "versions": versions,
-            "cpu": {"model": cpu_model(), "logical_cores": os.cpu_count(),
+            "cpu": {"model": cpu_model(), **cpu_identity(), "logical_cores": os.cpu_count(),
                     "platform": platform.platform()},
             "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
             "files": sorted(files), "python_executable": sys.executable}

@@ -51,6 +51,7 @@ def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsy
     assert info["budgets"]["dqn"]["time_limit_s"] == 2.0 and info["budgets"]["dqn"]["kind"] == "time"
     assert set(info["file_hashes"]) == set(info["files"]) - {"run.json"}
     assert info["versions"]["torch"].startswith("2.13.0") and info["cpu"]["logical_cores"] >= 1
+    assert info["cpu"]["family_model_stepping"].count("/") == 2 and info["cpu"]["simd"]
     assert info["wall_s"]["total"] > 0 and info["exit_code"] == 0
     df = pd.read_csv(out / "table1.csv", keep_default_na=False, na_values=[""])
     assert_table1_recomputable(df)
@@ -204,3 +205,13 @@ def test_differences_name_the_closest_limit_the_largest_spread_and_the_baseline(
     assert "Ribs Dmax ranges from 60.00 Gy (ils) to 66.00 Gy (heuristic), 6.00 Gy apart" in text
     assert "random's OAR Dmax lies above every optimized plan's in 1 of 2 organs (Ribs 70.0 Gy)" in text
     assert report.differences_md(df, t2.iloc[:0], checks, "p") == ""
+
+
+def test_cpu_identity_names_family_model_stepping_and_the_widest_simd(tmp_path):
+    cpu = "processor\t: {k}\ncpu family\t: 25\nmodel\t\t: 17\nstepping\t: 1\nflags\t\t: fpu {f}\n"
+    info = tmp_path / "cpuinfo"
+    info.write_text(cpu.format(k=0, f="sse4_2 avx avx2 avx512f") + "\n" + cpu.format(k=1, f="avx2"))
+    assert report.cpu_identity(info) == {"family_model_stepping": "25/17/1", "simd": "avx512f"}
+    info.write_text(cpu.format(k=0, f="sse4_2 avx2"))
+    assert report.cpu_identity(info)["simd"] == "avx2"
+    assert report.cpu_identity(tmp_path / "missing") == {}
