@@ -51,3 +51,26 @@ def chosen_groups(arg: str | None, known: list[str], flag: str) -> list[str] | N
     if unknown or not names:
         raise ValueError(f"{flag}: unknown {unknown or 'empty list'}; known: {', '.join(known)}")
     return names
+
+
+def median_time_by_size(rows: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
+    """One solver's rows of a scaling table -> (median ``wall_s`` per ``n_nodes``, whether every
+    row of that size was answered without building the model). The second is the exact solver
+    above the size it supports (``stopped_by`` "size"): it returns its warm start, so its time
+    is the warm start's, not the exact search's."""
+    g = rows.groupby("n_nodes")
+    stopped = rows["stopped_by"] if "stopped_by" in rows else pd.Series("", index=rows.index)
+    return g["wall_s"].median(), stopped.eq("size").groupby(rows["n_nodes"]).all()
+
+
+def time_exponent(rows: pd.DataFrame) -> float:
+    """k of median time ~ M^k (least squares in log-log) over one solver's rows, the sizes it
+    answered without building its model left out (:func:`median_time_by_size`); NaN with fewer
+    than two sizes left."""
+    import numpy as np
+
+    t, unbuilt = median_time_by_size(rows)
+    ok = t[np.isfinite(t) & (t > 0) & ~unbuilt]
+    if len(ok) < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(ok.index.to_numpy(float)), np.log(ok.to_numpy(float)), 1)[0])

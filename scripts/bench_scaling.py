@@ -19,10 +19,10 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import median_time_by_size, time_exponent
 from ckboo.executors import ProcessExecutor
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run
@@ -45,23 +45,15 @@ def cell_instances(m: int, n: int, k: int) -> list[LoadedInstance]:
     return out
 
 
-def fit_exponent(ms: np.ndarray, ts: np.ndarray) -> float:
-    ok = np.isfinite(ts) & (ts > 0)
-    if ok.sum() < 2:
-        return math.nan
-    return float(np.polyfit(np.log(ms[ok]), np.log(ts[ok]), 1)[0])
-
-
 def plot(df: pd.DataFrame, path) -> dict[str, float]:
     from ckboo.report.figures import method_color, plt, save_figure
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     exps = {}
     for solver, sub in df[df["n_beams"] == 25].groupby("solver"):
-        g = sub.groupby("n_nodes")
-        t = g["wall_s"].median()
-        mem = g["peak_rss_mb"].median()
-        exps[solver] = fit_exponent(t.index.to_numpy(float), t.to_numpy(float))
+        t = median_time_by_size(sub)[0]
+        mem = sub.groupby("n_nodes")["peak_rss_mb"].median()
+        exps[solver] = time_exponent(sub)
         axes[0].loglog(t.index, t.to_numpy(), "o-", color=method_color(solver),
                        label=f"{solver} (k = {exps[solver]:.2f})")
         axes[1].loglog(mem.index, mem.to_numpy(), "o-", color=method_color(solver), label=solver)

@@ -23,6 +23,7 @@ from pathlib import Path
 import pandas as pd
 
 from ckboo.atomic import write_text_atomic
+from ckboo.bench_io import median_time_by_size, time_exponent
 from ckboo.fingerprint import reevaluates
 from ckboo.instance import load_instance
 from ckboo.paths import REPO_ROOT
@@ -48,17 +49,18 @@ def scaling_markdown(df: pd.DataFrame) -> str:
              + " | exponent k (time ~ M^k) | peak RSS at M = 1000 (MB) |",
              "|---|" + "---:|" * (len(ms) + 2)]
     for solver, g in sub.groupby("solver", sort=False):
-        t = g.groupby("n_nodes")["wall_s"].median()
-        ok = t[np.isfinite(t) & (t > 0)]
-        k = np.polyfit(np.log(ok.index.to_numpy(float)), np.log(ok.to_numpy(float)), 1)[0] \
-            if len(ok) >= 2 else float("nan")
+        t, unbuilt = median_time_by_size(g)
+        k = time_exponent(g)
         mem = g[g["n_nodes"] == max(ms)]["peak_rss_mb"].median()
         fails = g.groupby("n_nodes")["status"].apply(lambda s: int((s == "failed").sum()))
         cells = [fmt_number(t.get(m, float("nan")), ".3g")
-                 + (f" ({fails[m]} failed)" if fails.get(m) else "") for m in ms]
+                 + (f" ({fails[m]} failed)" if fails.get(m) else "")
+                 + (" (no model)" if unbuilt.get(m, False) else "") for m in ms]
         lines.append(f"| {solver} | " + " | ".join(cells) + f" | {fmt_number(k, '.2f')} | "
                      f"{fmt_number(mem, ',.0f')} |")
     gap = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["gap"].median()
+    unbuilt_cpsat = {(m, n): bool(median_time_by_size(g)[1].get(m, False))
+                     for (m, n), g in df[df["solver"] == "cpsat"].groupby(["n_nodes", "n_beams"])}
     first = df[(df["solver"] == "cpsat")].groupby(["n_nodes", "n_beams"])["first_solution_s"].median()
     lines += ["", "cpsat at 60 s, median proven gap (time to CP-SAT's first own incumbent, s):", "",
               "| M \\ N | " + " | ".join(str(n) for n in sorted(df["n_beams"].unique())) + " |",
@@ -69,6 +71,8 @@ def scaling_markdown(df: pd.DataFrame) -> str:
             if (m, n) in gap.index and not np.isnan(gap[(m, n)]):
                 row.append(f"{fmt_number(100 * gap[(m, n)], '.1f')} % "
                            f"({fmt_number(first[(m, n)], '.1f')})")
+            elif (m, n) in gap.index and unbuilt_cpsat.get((m, n), False):
+                row.append("no model (above its size limit; the ILS warm start)")
             elif (m, n) in gap.index:
                 row.append("no bound (model not built in time)")
             else:

@@ -1,7 +1,9 @@
+import math
+
 import pandas as pd
 import pytest
 
-from ckboo.bench_io import chosen_groups, merge_groups
+from ckboo.bench_io import chosen_groups, median_time_by_size, merge_groups, time_exponent
 
 
 def test_merge_replaces_the_rerun_groups_and_keeps_the_others(tmp_path):
@@ -50,3 +52,15 @@ def test_a_run_over_every_group_rewrites_the_whole_file(tmp_path):
     out = merge_groups(path, pd.DataFrame({"set": ["b"], "v": [3.0]}), "set", "%g",
                        keep_others=False)
     assert pd.read_csv(path)["set"].tolist() == ["b"] and out["v"].tolist() == [3.0]
+
+
+def test_time_exponent_leaves_out_the_sizes_answered_without_a_model():
+    rows = pd.DataFrame({"n_nodes": [50, 50, 100, 200, 400, 1000],
+                         "wall_s": [1.0, 3.0, 4.0, 8.0, 0.5, 0.7],  # time ~ 2 * M / 100 up to 200
+                         "stopped_by": ["time", "time", "time", "time", "size", "size"]})
+    t, unbuilt = median_time_by_size(rows)
+    assert t[50] == 2.0 and list(unbuilt[unbuilt].index) == [400, 1000]
+    assert time_exponent(rows) == pytest.approx(1.0)
+    # without the column every size counts
+    assert time_exponent(rows.drop(columns="stopped_by")) < 0
+    assert math.isnan(time_exponent(rows[rows["n_nodes"] >= 400]))
