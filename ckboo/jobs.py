@@ -209,7 +209,9 @@ def outcome_to_record(job: Job, out: JobOutcome) -> dict[str, Any]:
             "method": job.method, "sequence": None if sol.sequence is None else list(sol.sequence),
             "status": sol.status, "wall_time_s": sol.wall_time_s, "exec_time_s": out.exec_time_s,
             "extras": json.loads(json.dumps(dict(sol.extras), default=str)),
-            "optimizes": out.optimizes, "full_length": sol.status != "reference"}
+            "optimizes": out.optimizes, "full_length": sol.status != "reference",
+            # a memory study reads it back with the rest (JSON has no NaN: unknown is null)
+            "peak_rss_mb": None if math.isnan(out.peak_rss_mb) else out.peak_rss_mb}
 
 
 def record_to_outcome(job: Job, rec: Mapping[str, Any]) -> JobOutcome:
@@ -217,4 +219,6 @@ def record_to_outcome(job: Job, rec: Mapping[str, Any]) -> JobOutcome:
     sol = make_solution(job.instance, job.solver, rec["sequence"], status=rec["status"],
                         wall_time_s=rec["wall_time_s"], seed=job.seed, extras=rec["extras"],
                         full_length=rec.get("full_length", True))
-    return JobOutcome(sol, float(rec["exec_time_s"]), optimizes=bool(rec["optimizes"]))
+    rss = rec.get("peak_rss_mb")  # records from before it was stored have none
+    return JobOutcome(sol, float(rec["exec_time_s"]), optimizes=bool(rec["optimizes"]),
+                      peak_rss_mb=math.nan if rss is None else float(rss))

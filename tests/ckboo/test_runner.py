@@ -4,6 +4,7 @@ parallel and Dask executors giving the same table, the overrun watchdog, sweeps 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -286,3 +287,21 @@ def test_resume_removes_half_done_writes_and_keeps_the_jobs(tmp_path):
     assert JobStore(tmp_path).remove_partial_writes() == 1
     assert sorted(p.name for p in jobs.iterdir()) == [".other-file.tmp", "0a1b.json"]
     assert JobStore(tmp_path / "absent").remove_partial_writes() == 0
+
+
+def test_a_stored_job_reads_back_its_peak_memory(tmp_path):
+    from ckboo.harness import LoadedInstance, SolverSpec, make_jobs
+    from ckboo.jobs import execute
+    from ckboo.jobstore import JobStore
+
+    inst = random_instance(4, GeneratorConfig(n_beam_nodes=12, n_beams=4))
+    job = make_jobs([LoadedInstance(tmp_path / "i.json", inst)], [SolverSpec("heuristic")], [0])[0]
+    out = execute(job)
+    assert out.peak_rss_mb > 0
+    store = JobStore(tmp_path)
+    store.save(job, out)
+    assert store.load(job).peak_rss_mb == out.peak_rss_mb
+    rec = json.loads(store.path(job).read_text())
+    del rec["peak_rss_mb"]  # a record written before the field existed
+    store.path(job).write_text(json.dumps(rec))
+    assert math.isnan(store.load(job).peak_rss_mb)
