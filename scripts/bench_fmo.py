@@ -4,8 +4,12 @@ on the same problem, one planning round, for each patient's 25-beam plans in res
 Target (issue 15): Clarabel solves the same problem within 2x L-BFGS-B's time, exploiting the
 engine's structure (dose = P x + S t, t = B x: the per-beam scatter stays a factor, so the KKT
 system stays sparse), and L-BFGS-B's objective lies within 0.1 % of Clarabel's optimum.
+Clarabel solves over a working set of rows, grown until no omitted row is active, which makes
+its answer the full problem's optimum (``ckboo.planning.fmo._solve_working_set``). Two ratios:
+per plan (``time_ratio``: the whole ``FluenceOptimizer.solve``, system and metrics included,
+as a planner waits for it) and per solve (``solve_time_ratio``: the optimizer alone).
 
-    python scripts/bench_fmo.py                 # results/bench/fmo.csv
+    python scripts/bench_fmo.py                 # results/bench/fmo.csv, Clarabel on 1 thread
     python scripts/bench_fmo.py --methods ils,heuristic --patients patient1
 
 A run on some patients replaces their rows and keeps the others' (``ckboo.bench_io``); each
@@ -17,6 +21,7 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
@@ -26,6 +31,7 @@ from ckboo.paths import RESULTS_DIR
 from ckboo.planning.fmo import FluenceOptimizer, default_protocol
 from ckboo.planning.patients import PATIENTS, load_patient
 from ckboo.report.report import cpu_model
+from ckboo.threads import set_job_threads
 
 OUT = RESULTS_DIR / "bench" / "fmo.csv"
 
@@ -35,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--patients", default=",".join(PATIENTS))
     ap.add_argument("--methods", default="ils,heuristic,dqn")
     ap.add_argument("--results", default=str(RESULTS_DIR / "table1.csv"))
+    ap.add_argument("--threads", type=int, default=1,
+                    help="Clarabel's threads (faer); L-BFGS-B's sparse products run on one")
+    ap.add_argument("--out", default=str(OUT))
     a = ap.parse_args(argv)
+    set_job_threads(a.threads)
     t1 = pd.read_csv(a.results, keep_default_na=False)
     rows = []
     jobs = [(p, m) for p in a.patients.split(",") for m in a.methods.split(",")]
@@ -53,17 +63,25 @@ def main(argv: list[str] | None = None) -> int:
             opt = FluenceOptimizer(patient, proto)
             t0 = time.perf_counter()
             plan = opt.solve(beams)
-            out[backend] = (time.perf_counter() - t0, plan.objective, plan.status)
-        (tl, ol, sl), (tc, oc, sc) = out["lbfgs"], out["clarabel"]
+            out[backend] = (time.perf_counter() - t0, plan.objective, plan.status, opt.last_stats)
+        (tl, ol, sl, stl), (tc, oc, sc, stc) = out["lbfgs"], out["clarabel"]
         rows.append({"patient": name, "method": method, "beams": len(beams),
                      "lbfgs_s": tl, "clarabel_s": tc, "time_ratio": tc / tl,
+                     "lbfgs_solve_s": stl["solve_s"], "clarabel_solve_s": stc["solve_s"],
+                     "solve_time_ratio": stc["solve_s"] / stl["solve_s"],
+                     "clarabel_rounds": stc["rounds"],
+                     "clarabel_working_terms": stc["working_terms"][-1],
+                     "total_terms": stc["total_terms"],
                      "lbfgs_objective": ol, "clarabel_objective": oc,
                      "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
-                     "lbfgs_status": sl, "clarabel_status": sc, "cpu": cpu_model()})
-    df = merge_groups(OUT, pd.DataFrame(rows), "patient", "%.6g")
+                     "lbfgs_status": sl, "clarabel_status": sc, "threads": a.threads,
+                     "cpu": cpu_model()})
+    out = Path(a.out)
+    df = merge_groups(out, pd.DataFrame(rows), "patient", "%.6g")
     print(df.to_string(index=False))
-    print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x; "
-          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {OUT}")
+    print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x per plan, "
+          f"{df['solve_time_ratio'].median():.2f}x per solve; "
+          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {out}")
     return 0
 
 

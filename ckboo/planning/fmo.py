@@ -41,6 +41,7 @@ from scipy.optimize import minimize
 from ckboo.planning.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
 from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
 from ckboo.planning.patients import OARS, PatientData, RowSet
+from ckboo.threads import job_threads
 
 CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination
 N_FRACTIONS = 5  # assumed fractionation of the paper's 60 Gy / 50 Gy lung plans
@@ -68,6 +69,12 @@ class Protocol:
     backend: str = "lbfgs"  # "lbfgs" (scipy L-BFGS-B) or "clarabel" (cvxpy + Clarabel)
     max_iter: int = 500  # within 0.3 % of the converged objective on the 100-beam clinical plans
     max_mu_per_node: float = 500.0  # per fraction: a planner's per-node limit (an assumption)
+    # Clarabel's working set (see _solve_working_set): rows within 1 % of their level at the
+    # predictor's plan join it up front. The predictor is the default L-BFGS-B solve (500
+    # iterations): its active set is close enough that one Clarabel solve settles (measured on
+    # the nine 25-beam patient plans), where 100 iterations left 0.1 % of F to a second solve
+    working_set_margin: float = 0.01
+    predictor_iter: int = 500
 
     def __post_init__(self) -> None:
         if self.backend not in ("lbfgs", "clarabel"):
@@ -150,53 +157,15 @@ def mu_per_beam(weights: np.ndarray, rects: np.ndarray, beam_of: np.ndarray, n_b
     return out
 
 
-def solve_penalized(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
-                    terms: list[tuple[Penalty, np.ndarray, np.ndarray]], rx: float,
-                    proto: Protocol, Dm: sp.csr_matrix, hard: list[tuple[np.ndarray, float]] = (),
-                    upper: np.ndarray | None = None, x0: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, str, float]:
-    """min  sum_p w_p / rx^2 sum_i v_pi (one-sided gap_i)_+^2 + mu sum(x)/n + sw |Dm x|^2 / m
-    over 0 <= x <= upper, dose d = P x + S t with t = B x (one value per beam: the factored
-    scatter keeps both solvers' systems sparse). ``terms`` are (penalty, rows, weights summing
-    to 1). ``x0`` warm-starts L-BFGS-B (a re-planning round starts from the last plan).
-    Returns (x, status, objective value)."""
+def penalty_objective(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
+                      terms: list[tuple[Penalty, np.ndarray, np.ndarray]], rx: float,
+                      proto: Protocol, Dm: sp.csr_matrix):
+    """The FMO objective F(x) and its gradient over every row of ``terms``: one function that
+    L-BFGS-B minimizes and that the Clarabel path uses to check its working set, so that both
+    backends report the same quantity."""
     n = P.shape[1]
     mu = proto.mu_weight / n
     sw = proto.smooth_weight / max(Dm.shape[0], 1)
-    if proto.backend == "clarabel":
-        # The dose of the penalized rows is a variable of its own (in units of Rx), defined once
-        # by d = (P x + S t) / rx: the target's under- and over-dose penalties share it instead of
-        # each carrying P's rows, which halves the constraint matrix (1.7 M nonzeros instead of
-        # 2.7 M on a 25-beam plan) and the fill of the KKT factorization, and keeps its entries
-        # of order one. What is left is intrinsic to an interior-point method on this engine: the
-        # beamlet block of the KKT system is dense (every target voxel sees ~30 beamlets of each
-        # beam), so each iteration factors a dense n x n block.
-        x = cp.Variable(n, nonneg=True)
-        t = cp.Variable(B.shape[0])
-        d = cp.Variable(P.shape[0])
-        cons = [d == (P / rx) @ x + (S / rx) @ t, t == B @ x]
-        obj = []
-        for p, idx, w in terms:
-            thr = p.threshold_gy / rx
-            r = cp.Variable(idx.size, nonneg=True)  # the positive part, as a linear epigraph
-            cons.append(r >= (thr - d[idx]) if p.kind == "under" else r >= (d[idx] - thr))
-            obj.append(p.weight * cp.sum_squares(cp.multiply(np.sqrt(w), r)))
-        obj.append(mu * cp.sum(x))
-        if Dm.shape[0]:
-            obj.append(sw * cp.sum_squares(Dm @ x))
-        cons += [d[idx] <= lim / rx for idx, lim in hard]
-        if upper is not None:
-            cons.append(x <= upper)
-        prob = cp.Problem(cp.Minimize(cp.sum(obj)), cons)
-        # a relative gap of 1e-6 is 1,000 times tighter than the 0.1 % certification needs and
-        # saves the last iterations of Clarabel's default 1e-8
-        prob.solve(solver=cp.CLARABEL, tol_gap_rel=CLARABEL_GAP_REL, tol_gap_abs=1e-10,
-                   tol_feas=1e-7)
-        if x.value is None:
-            return np.zeros(n), str(prob.status), float("inf")
-        return np.clip(np.asarray(x.value), 0, upper), str(prob.status), float(prob.value)
-    if hard:
-        raise ValueError("fmo: hard limits need backend='clarabel'")
     # one dtype throughout: a float32 matrix times a float64 vector converts the matrix per call
     P, S, B, Dm = (m.astype(np.float64) for m in (P, S, B, Dm))
     PT, ST, BT, DmT = P.T.tocsr(), S.T.tocsr(), B.T.tocsr(), Dm.T.tocsr()
@@ -215,13 +184,161 @@ def solve_penalized(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
         grad = PT @ g + BT @ (ST @ g) + mu + 2.0 * sw * (DmT @ Dx)
         return f + mu * float(x.sum()) + sw * float(Dx @ Dx), grad
 
-    if x0 is None:
-        x0 = np.ones(n)
+    def dose(x: np.ndarray) -> np.ndarray:
+        return P @ x + S @ (B @ x)
+
+    return fg, dose
+
+
+def solve_penalized(P: sp.csr_matrix, S: sp.csr_matrix, B: sp.csr_matrix,
+                    terms: list[tuple[Penalty, np.ndarray, np.ndarray]], rx: float,
+                    proto: Protocol, Dm: sp.csr_matrix, hard: list[tuple[np.ndarray, float]] = (),
+                    upper: np.ndarray | None = None, x0: np.ndarray | None = None,
+                    stats: dict | None = None) -> tuple[np.ndarray, str, float]:
+    """min  sum_p w_p / rx^2 sum_i v_pi (one-sided gap_i)_+^2 + mu sum(x)/n + sw |Dm x|^2 / m
+    over 0 <= x <= upper, dose d = P x + S t with t = B x (one value per beam: the factored
+    scatter keeps both solvers' systems sparse). ``terms`` are (penalty, rows, weights summing
+    to 1). ``x0`` warm-starts either backend (a re-planning round starts from the last plan).
+    ``stats``, when given, receives the solve's seconds and the Clarabel path's working-set
+    rounds and sizes.
+    Returns (x, status, objective F(x) over every row)."""
+    if hard and proto.backend != "clarabel":
+        raise ValueError("fmo: hard limits need backend='clarabel'")
+    stats = {} if stats is None else stats
+    t0 = time.perf_counter()
+    fg, dose = penalty_objective(P, S, B, terms, rx, proto, Dm)
+    if proto.backend == "clarabel":
+        out = _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose, stats)
+    else:
+        out = _solve_lbfgs(fg, P.shape[1], upper, x0, proto.max_iter)
+    stats["solve_s"] = time.perf_counter() - t0
+    return out
+
+
+def _solve_lbfgs(fg, n: int, upper: np.ndarray | None, x0: np.ndarray | None, max_iter: int
+                 ) -> tuple[np.ndarray, str, float]:
+    x0 = np.ones(n) if x0 is None else x0
     x0 = np.clip(x0, 0.0, upper)
     bounds = [(0, None)] * n if upper is None else list(zip(np.zeros(n), upper, strict=True))
     res = minimize(fg, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                   options={"maxiter": proto.max_iter, "ftol": 1e-11, "gtol": 1e-8, "maxcor": 30})
+                   options={"maxiter": max_iter, "ftol": 1e-11, "gtol": 1e-8, "maxcor": 30})
     return res.x, "optimal" if res.success else f"inaccurate ({res.message})", float(res.fun)
+
+
+def _active(d: np.ndarray, kind: str, level: float, margin: float = 0.0) -> np.ndarray:
+    """Rows whose one-sided term is positive at dose ``d`` (``margin`` > 0: or within that
+    fraction of its level)."""
+    if kind == "under":
+        return d < level * (1.0 + margin)
+    return d > level * (1.0 - margin)
+
+
+def _term_value(d: np.ndarray, p: Penalty, w: np.ndarray, rx: float) -> float:
+    """One penalty's share of F at dose ``d`` of its rows (weights ``w``)."""
+    r = np.maximum((p.threshold_gy - d) if p.kind == "under" else (d - p.threshold_gy), 0.0)
+    return p.weight / rx**2 * float(w @ (r * r))
+
+
+def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose, stats
+                       ) -> tuple[np.ndarray, str, float]:
+    """The exact optimum of the full problem from Clarabel solves over a working set of rows.
+
+    Why it is exact: every omitted term is nonnegative, so the reduced objective F_W is a lower
+    bound of F everywhere (and the reduced feasible set, without the omitted hard limits, holds
+    the full one). When the reduced optimum x_W has every omitted term at zero and every omitted
+    hard limit met, F(x_W) = F_W(x_W) = min F_W <= min F: x_W is optimal for the full problem,
+    and Clarabel's duality gap on the reduced problem is a gap on the full one. In general
+    F(x_W) - min F <= [F(x_W) - F_W(x_W)] + [F_W(x_W) - min F_W]: the omitted terms' value plus
+    Clarabel's gap, so x_W is accepted once the omitted terms add at most Clarabel's own relative
+    gap (1e-6) of F. Otherwise the omitted rows that x_W violates join the working set and
+    Clarabel solves again; the set only grows, so the loop ends.
+
+    Why it is fast: at the optimum only ~10 % of the penalized rows are active (patient1: 140 of
+    the 2,488 target terms and ~310 of the 7,180 others). A target row couples ~750 beamlets, and
+    Clarabel's factorization cost grows steeply with the number of such rows: the full problem
+    took 60-130 s, one working-set solve 3-12 s. The first working set comes from a predictor
+    (``predictor_iter`` L-BFGS-B iterations, or the caller's ``x0``): it only decides which rows
+    Clarabel sees first, never the answer, which the check above certifies on its own."""
+    n = P.shape[1]
+    if x0 is None:
+        x0, _, _ = _solve_lbfgs(fg, n, upper, None, proto.predictor_iter)
+    d = dose(np.clip(x0, 0.0, upper))
+    margin = proto.working_set_margin
+    in_w = [_active(d[idx], p.kind, p.threshold_gy, margin) for p, idx, _ in terms]
+    in_h = [_active(d[idx], "over", lim, margin) for idx, lim in hard]
+    rounds, terms_seen, shares = 0, [], []
+    while True:
+        rounds += 1
+        rows = np.unique(np.concatenate([idx[m] for (_, idx, _), m in zip(terms, in_w, strict=True)]
+                                        + [idx[m] for (idx, _), m in zip(hard, in_h, strict=True)]
+                                        + [np.zeros(0, np.int64)]))
+        terms_seen.append(int(sum(int(m.sum()) for m in in_w)))
+        sub_terms = [(p, np.searchsorted(rows, idx[m]), w[m])
+                     for (p, idx, w), m in zip(terms, in_w, strict=True)]
+        sub_hard = [(np.searchsorted(rows, idx[m]), lim) for (idx, lim), m in zip(hard, in_h, strict=True)]
+        x, status = _solve_clarabel(P[rows], S[rows], B, sub_terms, rx, proto, Dm, sub_hard,
+                                    upper, n)
+        if x is None:
+            break
+        d = dose(x)
+        f = fg(x)[0]
+        omitted = sum(_term_value(d[idx][~m], p, w[~m], rx)
+                      for (p, idx, w), m in zip(terms, in_w, strict=True))
+        shares.append(omitted / f if f > 0 else 0.0)
+        hard_missed = [_active(d[idx], "over", lim) & ~m for (idx, lim), m in zip(hard, in_h, strict=True)]
+        if omitted <= CLARABEL_GAP_REL * f and not any(h.any() for h in hard_missed):
+            break
+        for k, (p, idx, _) in enumerate(terms):
+            missed = _active(d[idx], p.kind, p.threshold_gy) & ~in_w[k]
+            in_w[k] |= missed | (_active(d[idx], p.kind, p.threshold_gy, margin) if missed.any() else False)
+        for k, (idx, lim) in enumerate(hard):
+            if hard_missed[k].any():
+                in_h[k] |= hard_missed[k] | _active(d[idx], "over", lim, margin)
+    stats.update(rounds=rounds, working_terms=terms_seen, omitted_share=shares,
+                 total_terms=int(sum(idx.size for _, idx, _ in terms)))
+    if x is None:
+        return np.zeros(n), status, float("inf")
+    return x, status, float(fg(x)[0])
+
+
+def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n
+                    ) -> tuple[np.ndarray | None, str]:
+    """One cvxpy + Clarabel solve of the penalized problem over the given rows.
+
+    The dose of the penalized rows is a variable of its own (in units of Rx), defined once by
+    d = (P x + S t) / rx: the target's under- and over-dose penalties share it instead of each
+    carrying P's rows, and its entries stay of order one. The beamlet block of the KKT system is
+    dense (every target voxel sees ~30 beamlets of each beam), so Clarabel runs faer's
+    supernodal factorization (dense kernels: 0.34 s per iteration against QDLDL's 2.8 s on a
+    2,000-variable dense block), on the job's threads."""
+    mu = proto.mu_weight / n  # the full problem's n: the working set drops rows, not columns
+    sw = proto.smooth_weight / max(Dm.shape[0], 1)
+    x = cp.Variable(n, nonneg=True)
+    t = cp.Variable(B.shape[0])
+    d = cp.Variable(P.shape[0])
+    cons = [d == (P / rx) @ x + (S / rx) @ t, t == B @ x]
+    obj = []
+    for p, idx, w in terms:
+        if not idx.size:
+            continue
+        thr = p.threshold_gy / rx
+        r = cp.Variable(idx.size, nonneg=True)  # the positive part, as a linear epigraph
+        cons.append(r >= (thr - d[idx]) if p.kind == "under" else r >= (d[idx] - thr))
+        obj.append(p.weight * cp.sum_squares(cp.multiply(np.sqrt(w), r)))
+    obj.append(mu * cp.sum(x))
+    if Dm.shape[0]:
+        obj.append(sw * cp.sum_squares(Dm @ x))
+    cons += [d[idx] <= lim / rx for idx, lim in hard if idx.size]
+    if upper is not None:
+        cons.append(x <= upper)
+    prob = cp.Problem(cp.Minimize(cp.sum(obj)), cons)
+    # a relative gap of 1e-6 is 1,000 times tighter than the 0.1 % certification needs and
+    # saves the last iterations of Clarabel's default 1e-8
+    prob.solve(solver=cp.CLARABEL, tol_gap_rel=CLARABEL_GAP_REL, tol_gap_abs=1e-10,
+               tol_feas=1e-7, direct_solve_method="faer", max_threads=job_threads())
+    if x.value is None:
+        return None, str(prob.status)
+    return np.clip(np.asarray(x.value), 0, upper), str(prob.status)
 
 
 class FluenceOptimizer:
@@ -320,9 +437,11 @@ class FluenceOptimizer:
         # the per-node MU limit, per beamlet: no beamlet opens for more MU than its beam may give
         upper = np.full(cols.size, proto.max_mu_per_node * N_FRACTIONS / scale)
         x0 = None if start is None else start / scale
+        stats: dict = {}
         x, status, obj = solve_penalized(P, S, B, terms, self.rx, proto,
-                                         self._smoothing_operator(cols), hard, upper, x0)
+                                         self._smoothing_operator(cols), hard, upper, x0, stats)
         self.last_objective = obj
+        self.last_stats = stats  # the Clarabel path's working-set rounds and sizes
         return np.clip(x, 0, None) * scale, status
 
     def _smoothing_operator(self, cols: np.ndarray) -> sp.csr_matrix:

@@ -116,3 +116,58 @@ def test_per_node_mu_limit_binds(mini_patient):
     plan = opt.solve([1, 3, 5])
     x = plan.weights / plan.normalization  # the solve's beamlet MU, before D95 scaling
     assert x.max() <= 1.0 * 5 * (1 + 1e-9)  # per fraction x 5 fractions
+
+
+def _solve_once(patient, proto, beams, from_zero=False):
+    """One round; ``from_zero`` starts the Clarabel path's working set from the plan x = 0."""
+    opt = FluenceOptimizer(patient, replace(proto, max_rounds=1))
+    cols, _ = opt.beam_columns(beams)
+    x, status = opt._solve_once(cols, opt.protocol, np.zeros(cols.size) if from_zero else None)
+    return opt, x, status
+
+
+def test_clarabel_working_set_reaches_the_full_problems_optimum(mini_patient):
+    """The working set drops rows whose terms vanish; the optimum must be the full problem's.
+    A margin this large puts every row in the first working set: the full problem itself."""
+    base = replace(default_protocol(60.0), backend="clarabel")
+    beams = [1, 3, 5, 7]
+    ws, x_ws, s_ws = _solve_once(mini_patient, base, beams)
+    full, x_full, s_full = _solve_once(mini_patient, replace(base, working_set_margin=1e9), beams)
+    assert s_ws == s_full == "optimal"
+    assert full.last_stats["working_terms"] == [full.last_stats["total_terms"]]
+    assert ws.last_stats["working_terms"][-1] < full.last_stats["working_terms"][0]
+    assert ws.last_objective == pytest.approx(full.last_objective, rel=1e-5)
+
+
+def test_clarabel_working_set_grows_from_a_bad_start_until_nothing_omitted_is_active(mini_patient):
+    """From x = 0 only the target's under-dose rows are active: the first working set has no
+    over-dose row, Clarabel's answer overdoses rows it did not see, they join, and the loop
+    ends at the full problem's optimum with no omitted row active."""
+    base = replace(default_protocol(60.0), backend="clarabel")
+    beams = [1, 3, 5, 7]
+    opt, x, status = _solve_once(mini_patient, base, beams, from_zero=True)
+    assert status == "optimal"
+    assert opt.last_stats["rounds"] >= 2
+    sizes = opt.last_stats["working_terms"]
+    assert sizes == sorted(sizes) and sizes[0] < sizes[-1]
+    ref, _, _ = _solve_once(mini_patient, replace(base, working_set_margin=1e9), beams)
+    assert opt.last_objective == pytest.approx(ref.last_objective, rel=1e-5)
+
+
+def test_clarabel_working_set_keeps_omitted_hard_limits(mini_patient):
+    """A hard target maximum below the unconstrained plan's, from x = 0 (no row near the limit
+    there, so the first working set holds none of them): every row must still meet it."""
+    base = replace(default_protocol(60.0), backend="clarabel")
+    beams = [1, 3, 5, 7]
+    free, x_free, _ = _solve_once(mini_patient, base, beams)
+    cols, _ = free.beam_columns(beams)
+    dose = mini_patient.dose.dose(x_free, cols) / 100.0
+    target = free.rows_excl["Target"].rows
+    limit = 0.97 * float(dose[target].max())
+    capped, x, status = _solve_once(mini_patient, replace(base, hard_max_gy={"Target": limit}), beams,
+                                    from_zero=True)
+    assert capped.last_stats["rounds"] >= 2
+    assert status == "optimal"
+    dose = mini_patient.dose.dose(x, cols) / 100.0
+    assert float(dose[target].max()) <= limit * (1 + 1e-5)
+    assert capped.last_objective >= free.last_objective
