@@ -74,7 +74,7 @@ class Protocol:
     # iterations): its active set is close enough that one Clarabel solve settles (measured on
     # the nine 25-beam patient plans), where 100 iterations left 0.1 % of F to a second solve
     working_set_margin: float = 0.01
-    predictor_iter: int = 500
+    predictor_iter: int = 500  # 0: the working set comes from the start plan itself
 
     def __post_init__(self) -> None:
         if self.backend not in ("lbfgs", "clarabel"):
@@ -257,11 +257,13 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     the 2,488 target terms and ~310 of the 7,180 others). A target row couples ~750 beamlets, and
     Clarabel's factorization cost grows steeply with the number of such rows: the full problem
     took 60-130 s, one working-set solve 3-12 s. The first working set comes from a predictor
-    (``predictor_iter`` L-BFGS-B iterations, or the caller's ``x0``): it only decides which rows
+    (``predictor_iter`` L-BFGS-B iterations from the caller's ``x0``, a re-planning round's last
+    plan; with 0 iterations ``x0`` itself): it only decides which rows
     Clarabel sees first, never the answer, which the check above certifies on its own."""
     n = P.shape[1]
-    if x0 is None:
-        x0, _, _ = _solve_lbfgs(fg, n, upper, None, proto.predictor_iter)
+    x0 = np.ones(n) if x0 is None else x0
+    if proto.predictor_iter > 0:
+        x0, _, _ = _solve_lbfgs(fg, n, upper, x0, proto.predictor_iter)
     d = dose(np.clip(x0, 0.0, upper))
     margin = proto.working_set_margin
     in_w = [_active(d[idx], p.kind, p.threshold_gy, margin) for p, idx, _ in terms]

@@ -119,7 +119,10 @@ def test_per_node_mu_limit_binds(mini_patient):
 
 
 def _solve_once(patient, proto, beams, from_zero=False):
-    """One round; ``from_zero`` starts the Clarabel path's working set from the plan x = 0."""
+    """One round; ``from_zero`` builds the Clarabel path's first working set from the plan x = 0
+    itself (no predictor)."""
+    if from_zero:
+        proto = replace(proto, predictor_iter=0)
     opt = FluenceOptimizer(patient, replace(proto, max_rounds=1))
     cols, _ = opt.beam_columns(beams)
     x, status = opt._solve_once(cols, opt.protocol, np.zeros(cols.size) if from_zero else None)
