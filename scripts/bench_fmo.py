@@ -76,12 +76,12 @@ def main(argv: list[str] | None = None) -> int:
                      "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
                      "lbfgs_status": sl, "clarabel_status": sc, "threads": a.threads,
                      "cpu": cpu_model()})
-    out = Path(a.out)
-    df = merge_groups(out, pd.DataFrame(rows), "patient", "%.6g")
+    out_path = Path(a.out)
+    df = merge_groups(out_path, pd.DataFrame(rows), "patient", "%.6g")
     print(df.to_string(index=False))
     print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x per plan, "
           f"{df['solve_time_ratio'].median():.2f}x per solve; "
-          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {out}")
+          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {out_path}")
     return 0
 
 

@@ -292,7 +292,8 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
             break
         for k, (p, idx, _) in enumerate(terms):
             missed = _active(d[idx], p.kind, p.threshold_gy) & ~in_w[k]
-            in_w[k] |= missed | (_active(d[idx], p.kind, p.threshold_gy, margin) if missed.any() else False)
+            if missed.any():
+                in_w[k] |= missed | _active(d[idx], p.kind, p.threshold_gy, margin)
         for k, (idx, lim) in enumerate(hard):
             if hard_missed[k].any():
                 in_h[k] |= hard_missed[k] | _active(d[idx], "over", lim, margin)
@@ -300,7 +301,7 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
                  total_terms=int(sum(idx.size for _, idx, _ in terms)))
     if x is None:
         return np.zeros(n), status, float("inf")
-    return x, status, float(fg(x)[0])
+    return x, status, float(f)  # F of the accepted x, computed for the check above
 
 
 def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n
@@ -443,7 +444,7 @@ class FluenceOptimizer:
         x, status, obj = solve_penalized(P, S, B, terms, self.rx, proto,
                                          self._smoothing_operator(cols), hard, upper, x0, stats)
         self.last_objective = obj
-        self.last_stats = stats  # the Clarabel path's working-set rounds and sizes
+        self.last_stats = stats  # the solve's seconds; the Clarabel path's working-set rounds and sizes
         return np.clip(x, 0, None) * scale, status
 
     def _smoothing_operator(self, cols: np.ndarray) -> sp.csr_matrix:
