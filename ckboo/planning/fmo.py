@@ -69,12 +69,22 @@ class Protocol:
     backend: str = "lbfgs"  # "lbfgs" (scipy L-BFGS-B) or "clarabel" (cvxpy + Clarabel)
     max_iter: int = 500  # within 0.3 % of the converged objective on the 100-beam clinical plans
     max_mu_per_node: float = 500.0  # per fraction: a planner's per-node limit (an assumption)
-    # Clarabel's working set (see _solve_working_set): rows within 1 % of their level at the
-    # predictor's plan join it up front. The predictor is the default L-BFGS-B solve (500
-    # iterations): its active set is close enough that one Clarabel solve settles (measured on
-    # the nine 25-beam patient plans), where 100 iterations left 0.1 % of F to a second solve
+    # Clarabel's working set (see _solve_working_set). Rows within 1 % of their level at the
+    # predictor's plan join it up front; sparse rows (dose from at most 5 % of the beamlets: ribs,
+    # cord, esophagus, body at the field edge) within 25 %: a sparse row's dose hangs on a few
+    # beamlets that are still moving at the predictor, so it is the row the reduced problem
+    # overshoots (patient2 after 200 iterations: two rib rows at 0.80 and 0.92 of their level left
+    # 0.12 % of F to a second solve), and a dense row is where Clarabel's time goes, so those get
+    # the tight margin. The answer is accepted once the omitted terms add at most
+    # ``working_set_tol`` of F: it is then within that plus Clarabel's 1e-6 gap of the full
+    # optimum, ten times tighter than the 0.1 % at which it certifies L-BFGS-B. Measured on the
+    # nine 25-beam patient plans with a 300-iteration predictor: one Clarabel solve settles each,
+    # the omitted terms at most 3.5e-5 of F (200 iterations: 1.6e-3 on patient1's ILS plan).
     working_set_margin: float = 0.01
-    predictor_iter: int = 500  # 0: the working set comes from the start plan itself
+    sparse_row_margin: float = 0.25
+    sparse_row_share: float = 0.05
+    working_set_tol: float = 1e-4
+    predictor_iter: int = 300  # 0: the working set comes from the start plan itself
 
     def __post_init__(self) -> None:
         if self.backend not in ("lbfgs", "clarabel"):
@@ -249,14 +259,16 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     hard limit met, F(x_W) = F_W(x_W) = min F_W <= min F: x_W is optimal for the full problem,
     and Clarabel's duality gap on the reduced problem is a gap on the full one. In general
     F(x_W) - min F <= [F(x_W) - F_W(x_W)] + [F_W(x_W) - min F_W]: the omitted terms' value plus
-    Clarabel's gap, so x_W is accepted once the omitted terms add at most Clarabel's own relative
-    gap (1e-6) of F. Otherwise the omitted rows that x_W violates join the working set and
+    Clarabel's gap, so x_W is accepted once the omitted terms add at most ``working_set_tol`` of
+    F; ``stats["certified_gap"]`` is that sum relative to F(x_W), a bound on how far x_W is from
+    the full optimum. Otherwise the omitted rows that x_W violates join the working set and
     Clarabel solves again; the set only grows, so the loop ends.
 
     Why it is fast: at the optimum only ~10 % of the penalized rows are active (patient1: 140 of
     the 2,488 target terms and ~310 of the 7,180 others). A target row couples ~750 beamlets, and
-    Clarabel's factorization cost grows steeply with the number of such rows: the full problem
-    took 60-130 s, one working-set solve 3-12 s. The first working set comes from a predictor
+    Clarabel's time grows about with the cube of the number of such rows (patient2: 1,104 terms
+    5.4 s, 1,457 terms 11 s, 3,842 terms 160 s; the full problem took 60-130 s), so the margins
+    are tight where rows are dense. The first working set comes from a predictor
     (``predictor_iter`` L-BFGS-B iterations from the caller's ``x0``, a re-planning round's last
     plan; with 0 iterations ``x0`` itself): it only decides which rows
     Clarabel sees first, never the answer, which the check above certifies on its own."""
@@ -265,9 +277,14 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     if proto.predictor_iter > 0:
         x0, _, _ = _solve_lbfgs(fg, n, upper, x0, proto.predictor_iter)
     d = dose(np.clip(x0, 0.0, upper))
-    margin = proto.working_set_margin
-    in_w = [_active(d[idx], p.kind, p.threshold_gy, margin) for p, idx, _ in terms]
-    in_h = [_active(d[idx], "over", lim, margin) for idx, lim in hard]
+    sparse_row = P.getnnz(axis=1) <= proto.sparse_row_share * n
+
+    def near(d_rows: np.ndarray, idx: np.ndarray, kind: str, level: float) -> np.ndarray:
+        return (_active(d_rows, kind, level, proto.working_set_margin)
+                | (sparse_row[idx] & _active(d_rows, kind, level, proto.sparse_row_margin)))
+
+    in_w = [near(d[idx], idx, p.kind, p.threshold_gy) for p, idx, _ in terms]
+    in_h = [near(d[idx], idx, "over", lim) for idx, lim in hard]
     rounds, terms_seen, shares = 0, [], []
     while True:
         rounds += 1
@@ -288,16 +305,17 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
                       for (p, idx, w), m in zip(terms, in_w, strict=True))
         shares.append(omitted / f if f > 0 else 0.0)
         hard_missed = [_active(d[idx], "over", lim) & ~m for (idx, lim), m in zip(hard, in_h, strict=True)]
-        if omitted <= CLARABEL_GAP_REL * f and not any(h.any() for h in hard_missed):
+        if omitted <= proto.working_set_tol * f and not any(h.any() for h in hard_missed):
             break
         for k, (p, idx, _) in enumerate(terms):
             missed = _active(d[idx], p.kind, p.threshold_gy) & ~in_w[k]
             if missed.any():
-                in_w[k] |= missed | _active(d[idx], p.kind, p.threshold_gy, margin)
+                in_w[k] |= missed | near(d[idx], idx, p.kind, p.threshold_gy)
         for k, (idx, lim) in enumerate(hard):
             if hard_missed[k].any():
-                in_h[k] |= hard_missed[k] | _active(d[idx], "over", lim, margin)
+                in_h[k] |= hard_missed[k] | near(d[idx], idx, "over", lim)
     stats.update(rounds=rounds, working_terms=terms_seen, omitted_share=shares,
+                 certified_gap=(shares[-1] + CLARABEL_GAP_REL) if shares else float("inf"),
                  total_terms=int(sum(idx.size for _, idx, _ in terms)))
     if x is None:
         return np.zeros(n), status, float("inf")

@@ -139,7 +139,9 @@ def test_clarabel_working_set_reaches_the_full_problems_optimum(mini_patient):
     assert s_ws == s_full == "optimal"
     assert full.last_stats["working_terms"] == [full.last_stats["total_terms"]]
     assert ws.last_stats["working_terms"][-1] < full.last_stats["working_terms"][0]
-    assert ws.last_objective == pytest.approx(full.last_objective, rel=1e-5)
+    # accepted within working_set_tol (+ Clarabel's gap) of the full optimum, as certified
+    assert ws.last_stats["certified_gap"] <= base.working_set_tol + 1e-6
+    assert ws.last_objective == pytest.approx(full.last_objective, rel=base.working_set_tol + 1e-6)
 
 
 def test_clarabel_working_set_grows_from_a_bad_start_until_nothing_omitted_is_active(mini_patient):
@@ -154,7 +156,7 @@ def test_clarabel_working_set_grows_from_a_bad_start_until_nothing_omitted_is_ac
     sizes = opt.last_stats["working_terms"]
     assert sizes == sorted(sizes) and sizes[0] < sizes[-1]
     ref, _, _ = _solve_once(mini_patient, replace(base, working_set_margin=1e9), beams)
-    assert opt.last_objective == pytest.approx(ref.last_objective, rel=1e-5)
+    assert opt.last_objective == pytest.approx(ref.last_objective, rel=base.working_set_tol + 1e-6)
 
 
 def test_clarabel_working_set_keeps_omitted_hard_limits(mini_patient):
