@@ -5,7 +5,8 @@ Target (issue 15): Clarabel solves the same problem within 2x L-BFGS-B's time, e
 engine's structure (dose = P x + S t, t = B x: the per-beam scatter stays a factor, so the KKT
 system stays sparse), and L-BFGS-B's objective lies within 0.1 % of Clarabel's optimum.
 Clarabel solves over a working set of rows, grown until no omitted row is active, which makes
-its answer the full problem's optimum (``ckboo.planning.fmo._solve_working_set``). Two ratios:
+its answer the full problem's optimum to ``certified_gap`` (``ckboo.planning.fmo._solve_working_set``);
+``lbfgs_certified_gap_pct`` bounds L-BFGS-B's distance to the optimum with it. Two ratios:
 per plan (``time_ratio``: the whole ``FluenceOptimizer.solve``, system and metrics included,
 as a planner waits for it) and per solve (``solve_time_ratio``: the optimizer alone).
 
@@ -74,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
                      "total_terms": stc["total_terms"],
                      "lbfgs_objective": ol, "clarabel_objective": oc,
                      "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
+                     # min F >= Clarabel's F x (1 - certified gap): how far L-BFGS-B can be
+                     "clarabel_certified_gap_pct": 100.0 * stc["certified_gap"],
+                     "lbfgs_certified_gap_pct": 100.0 * (ol / (oc * (1.0 - stc["certified_gap"])) - 1.0),
                      "lbfgs_status": sl, "clarabel_status": sc, "threads": a.threads,
                      "cpu": cpu_model()})
     out_path = Path(a.out)
@@ -81,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     print(df.to_string(index=False))
     print(f"median Clarabel / L-BFGS-B time {df['time_ratio'].median():.2f}x per plan, "
           f"{df['solve_time_ratio'].median():.2f}x per solve; "
-          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %; wrote {out_path}")
+          f"largest objective gap {df['objective_gap_pct'].abs().max():.3f} %, L-BFGS-B certified "
+          f"within {df['lbfgs_certified_gap_pct'].max():.3f} % of the optimum; wrote {out_path}")
     return 0
 
 
