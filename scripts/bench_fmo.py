@@ -75,9 +75,9 @@ def main(argv: list[str] | None = None) -> int:
                      "total_terms": stc["total_terms"],
                      "lbfgs_objective": ol, "clarabel_objective": oc,
                      "objective_gap_pct": 100.0 * (ol - oc) / abs(oc),
-                     # min F >= Clarabel's F x (1 - certified gap): how far L-BFGS-B can be
+                     # min F >= Clarabel's lower bound: how far each answer can be from it
                      "clarabel_certified_gap_pct": 100.0 * stc["certified_gap"],
-                     "lbfgs_certified_gap_pct": 100.0 * (ol / (oc * (1.0 - stc["certified_gap"])) - 1.0),
+                     "lbfgs_certified_gap_pct": 100.0 * (ol / stc["lower_bound"] - 1.0),
                      "lbfgs_status": sl, "clarabel_status": sc, "threads": a.threads,
                      "cpu": cpu_model()})
     out_path = Path(a.out)

@@ -43,7 +43,8 @@ from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_m
 from ckboo.planning.patients import OARS, PatientData, RowSet
 from ckboo.threads import job_threads
 
-CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination
+CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination (against max(1, |obj|))
+CLARABEL_GAP_ABS = 1e-10  # and its absolute one: it stops at whichever is met first
 N_FRACTIONS = 5  # assumed fractionation of the paper's 60 Gy / 50 Gy lung plans
 
 
@@ -260,8 +261,9 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     and Clarabel's duality gap on the reduced problem is a gap on the full one. In general
     F(x_W) - min F <= [F(x_W) - F_W(x_W)] + [F_W(x_W) - min F_W]: the omitted terms' value plus
     Clarabel's gap, so x_W is accepted once the omitted terms add at most ``working_set_tol`` of
-    F; ``stats["certified_gap"]`` is that sum relative to F(x_W), a bound on how far x_W is from
-    the full optimum. Otherwise the omitted rows that x_W violates join the working set and
+    F. ``stats["lower_bound"]`` is Clarabel's bound on min F_W <= min F (its primal objective less
+    its gap at termination) and ``stats["certified_gap"]`` = (F(x_W) - that bound) / F(x_W): how far
+    x_W can be from the full optimum, omitted terms included. Otherwise the omitted rows that x_W violates join the working set and
     Clarabel solves again; the set only grows, so the loop ends.
 
     Why it is fast: at the optimum only ~10 % of the penalized rows are active (patient1: 140 of
@@ -277,6 +279,7 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     if proto.predictor_iter > 0:
         x0, _, _ = _solve_lbfgs(fg, n, upper, x0, proto.predictor_iter)
     d = dose(np.clip(x0, 0.0, upper))
+    f = fg(np.clip(x0, 0.0, upper))[0]  # >= min F: Clarabel's objective is scaled by it
     sparse_row = P.getnnz(axis=1) <= proto.sparse_row_share * n
 
     def near(d_rows: np.ndarray, idx: np.ndarray, kind: str, level: float) -> np.ndarray:
@@ -285,7 +288,7 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
 
     in_w = [near(d[idx], idx, p.kind, p.threshold_gy) for p, idx, _ in terms]
     in_h = [near(d[idx], idx, "over", lim) for idx, lim in hard]
-    rounds, terms_seen, shares = 0, [], []
+    rounds, terms_seen, shares, bound = 0, [], [], -np.inf
     while True:
         rounds += 1
         rows = np.unique(np.concatenate([idx[m] for (_, idx, _), m in zip(terms, in_w, strict=True)]
@@ -295,8 +298,8 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
         sub_terms = [(p, np.searchsorted(rows, idx[m]), w[m])
                      for (p, idx, w), m in zip(terms, in_w, strict=True)]
         sub_hard = [(np.searchsorted(rows, idx[m]), lim) for (idx, lim), m in zip(hard, in_h, strict=True)]
-        x, status = _solve_clarabel(P[rows], S[rows], B, sub_terms, rx, proto, Dm, sub_hard,
-                                    upper, n)
+        x, status, bound = _solve_clarabel(P[rows], S[rows], B, sub_terms, rx, proto, Dm, sub_hard,
+                                           upper, n, 1.0 / max(f, 1e-12))
         if x is None:
             break
         d = dose(x)
@@ -315,15 +318,16 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
             if hard_missed[k].any():
                 in_h[k] |= hard_missed[k] | near(d[idx], idx, "over", lim)
     stats.update(rounds=rounds, working_terms=terms_seen, omitted_share=shares,
-                 certified_gap=(shares[-1] + CLARABEL_GAP_REL) if shares else float("inf"),
+                 lower_bound=float(bound),
+                 certified_gap=float((f - bound) / f) if x is not None and f > 0 else float("inf"),
                  total_terms=int(sum(idx.size for _, idx, _ in terms)))
     if x is None:
         return np.zeros(n), status, float("inf")
     return x, status, float(f)  # F of the accepted x, computed for the check above
 
 
-def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n
-                    ) -> tuple[np.ndarray | None, str]:
+def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n, obj_scale: float
+                    ) -> tuple[np.ndarray | None, str, float]:
     """One cvxpy + Clarabel solve of the penalized problem over the given rows.
 
     The dose of the penalized rows is a variable of its own (in units of Rx), defined once by
@@ -331,7 +335,13 @@ def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n
     carrying P's rows, and its entries stay of order one. The beamlet block of the KKT system is
     dense (every target voxel sees ~30 beamlets of each beam), so Clarabel runs faer's
     supernodal factorization (dense kernels: 0.34 s per iteration against QDLDL's 2.8 s on a
-    2,000-variable dense block), on the job's threads."""
+    2,000-variable dense block), on the job's threads.
+
+    The objective is multiplied by ``obj_scale`` (1 / an F known to be at least the optimum), so
+    that it is of order one: Clarabel's relative gap is taken against max(1, |objective|), so on
+    F ~ 0.01 its 1e-6 would be 1e-4 of F. Returns (x, status, a lower bound of the reduced
+    problem's optimum, hence of the full one's): the primal objective less Clarabel's gap at
+    termination."""
     mu = proto.mu_weight / n  # the full problem's n: the working set drops rows, not columns
     sw = proto.smooth_weight / max(Dm.shape[0], 1)
     x = cp.Variable(n, nonneg=True)
@@ -352,14 +362,16 @@ def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n
     cons += [d[idx] <= lim / rx for idx, lim in hard if idx.size]
     if upper is not None:
         cons.append(x <= upper)
-    prob = cp.Problem(cp.Minimize(cp.sum(obj)), cons)
+    prob = cp.Problem(cp.Minimize(obj_scale * cp.sum(obj)), cons)
     # a relative gap of 1e-6 is 1,000 times tighter than the 0.1 % certification needs and
     # saves the last iterations of Clarabel's default 1e-8
-    prob.solve(solver=cp.CLARABEL, tol_gap_rel=CLARABEL_GAP_REL, tol_gap_abs=1e-10,
+    prob.solve(solver=cp.CLARABEL, tol_gap_rel=CLARABEL_GAP_REL, tol_gap_abs=CLARABEL_GAP_ABS,
                tol_feas=1e-7, direct_solve_method="faer", max_threads=job_threads())
     if x.value is None:
-        return None, str(prob.status)
-    return np.clip(np.asarray(x.value), 0, upper), str(prob.status)
+        return None, str(prob.status), -np.inf
+    p = float(prob.value)
+    bound = (p - max(CLARABEL_GAP_ABS, CLARABEL_GAP_REL * max(1.0, abs(p)))) / obj_scale
+    return np.clip(np.asarray(x.value), 0, upper), str(prob.status), bound
 
 
 class FluenceOptimizer:
