@@ -263,8 +263,9 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     Clarabel's gap, so x_W is accepted once the omitted terms add at most ``working_set_tol`` of
     F. ``stats["lower_bound"]`` is Clarabel's bound on min F_W <= min F (its primal objective less
     its gap at termination) and ``stats["certified_gap"]`` = (F(x_W) - that bound) / F(x_W): how far
-    x_W can be from the full optimum, omitted terms included. Otherwise the omitted rows that x_W violates join the working set and
-    Clarabel solves again; the set only grows, so the loop ends.
+    x_W can be from the full optimum, omitted terms included. Otherwise the omitted rows that
+    x_W violates join the working set and Clarabel solves again; the set only grows, so the
+    loop ends.
 
     Why it is fast: at the optimum only ~10 % of the penalized rows are active (patient1: 140 of
     the 2,488 target terms and ~310 of the 7,180 others). A target row couples ~750 beamlets, and
