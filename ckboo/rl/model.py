@@ -31,7 +31,26 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ckboo.rl.env import N_STATIC, State
+from ckboo.rl.env import N_STATIC, InstanceTensors, State
+
+_FAR = 1e3  # log1p-compressed step features are clipped at this many typical step costs
+
+
+def _unit(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """A cost in units of the instance's typical step cost, log-compressed and bounded."""
+    return torch.log1p(torch.nan_to_num(x / sigma, posinf=_FAR).clamp(0.0, _FAR)).float()
+
+
+@dataclass(frozen=True)
+class StaticInputs:
+    """What a rollout's states share, computed once per rollout instead of once per step
+    (a greedy rollout is 25 small forward passes, so per-step work that does not change is a
+    measurable share of its time). The same values the per-step path computes, bit for bit."""
+
+    bias: torch.Tensor  # (B, heads, n, n) attention bias from the edges
+    home: torch.Tensor  # (B, n) one-hot of the home node
+    score: torch.Tensor  # (B, n) the dose term in step-cost units
+    back: torch.Tensor  # (B, n) the return leg to home in step-cost units
 
 
 @dataclass(frozen=True)
@@ -61,12 +80,18 @@ class AttentionBlock(nn.Module):
         self.ff = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Linear(ffn, dim))
 
     def forward(self, h: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        # functional calls on the modules' own parameters: the same kernels as calling the
+        # modules, without nn.Module's per-call dispatch (~7 % of a greedy rollout)
         B, n, d = h.shape
-        q, k, v = self.qkv(self.norm1(h)).view(B, n, 3, self.heads, d // self.heads).unbind(2)
+        n1, n2, ff1, ff2 = self.norm1, self.norm2, self.ff[0], self.ff[2]
+        x = F.layer_norm(h, n1.normalized_shape, n1.weight, n1.bias, n1.eps)
+        q, k, v = F.linear(x, self.qkv.weight, self.qkv.bias).view(
+            B, n, 3, self.heads, d // self.heads).unbind(2)
         a = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
                                            attn_mask=bias)
-        h = h + self.out(a.transpose(1, 2).reshape(B, n, d))
-        return h + self.ff(self.norm2(h))
+        h = h + F.linear(a.transpose(1, 2).reshape(B, n, d), self.out.weight, self.out.bias)
+        x = F.layer_norm(h, n2.normalized_shape, n2.weight, n2.bias, n2.eps)
+        return h + F.linear(torch.relu(F.linear(x, ff1.weight, ff1.bias)), ff2.weight, ff2.bias)
 
 
 class QNetwork(nn.Module):
@@ -99,7 +124,9 @@ class QNetwork(nn.Module):
         w = first.weight
         z = (F.linear(h, w[:, :dim]) + F.linear(ctx, w[:, dim:dim + ctx.shape[-1]], first.bias)[:, None, :]
              + F.linear(step, w[:, dim + ctx.shape[-1]:]))
-        return self.head[1:](z).squeeze(-1)
+        for layer in self.head[2::2]:  # ReLU, Linear, ... : the rest of the MLP, functionally
+            z = F.linear(torch.relu(z), layer.weight, layer.bias)
+        return z.squeeze(-1)
 
     def edge_bias(self, d) -> torch.Tensor:
         """(B, heads, n, n) attention bias from the instance's edges (static: a rollout reuses it).
@@ -108,22 +135,31 @@ class QNetwork(nn.Module):
         dist = torch.nan_to_num(d.dist.float(), posinf=2.0).clamp(max=2.0)
         return self.edge(torch.stack([dist, d.cos], dim=-1)).permute(0, 3, 1, 2).contiguous()
 
-    def forward(self, env: State, bias: torch.Tensor | None = None) -> torch.Tensor:
-        """Q-values (B, n) of the states; -inf on masked actions."""
+    def static_inputs(self, d: InstanceTensors) -> StaticInputs:
+        """The inputs that stay fixed over a rollout of these instances."""
+        B, n = d.batch, d.n
+        ar = torch.arange(B)
+        home = torch.zeros(B, n)
+        home[ar, d.home] = 1.0
+        sigma = d.cost_scale[:, None]
+        return StaticInputs(bias=self.edge_bias(d), home=home, score=_unit(d.score, sigma),
+                            back=_unit(d.dist[ar, :, d.home], sigma))
+
+    def forward(self, env: State, static: StaticInputs | None = None) -> torch.Tensor:
+        """Q-values (B, n) of the states; -inf on masked actions. ``static``: this batch's
+        :meth:`static_inputs`, where a rollout has it already."""
         d = env.d
         B, n = d.batch, d.n
         ar = torch.arange(B)
+        if static is None:
+            static = self.static_inputs(d)
         cur = torch.zeros(B, n)
         cur[ar, env.current] = 1.0
-        home = torch.zeros(B, n)
-        home[ar, d.home] = 1.0
         x = torch.cat([d.node_feats, env.selected.float()[..., None], cur[..., None],
-                       home[..., None]], dim=-1)
-        h = self.embed(x)
-        if bias is None:
-            bias = self.edge_bias(d)
+                       static.home[..., None]], dim=-1)
+        h = F.linear(x, self.embed.weight, self.embed.bias)
         for blk in self.blocks:
-            h = blk(h, bias)
+            h = blk(h, static.bias)
         chosen = (env.selected & (torch.arange(n)[None, :] != d.home[:, None])).float()
         n_chosen = chosen.sum(1, keepdim=True).clamp(min=1.0)
         ctx = torch.cat([h[ar, env.current], (chosen[..., None] * h).sum(1) / n_chosen,
@@ -136,23 +172,21 @@ class QNetwork(nn.Module):
         finite = torch.isfinite(cost)
         allowed = ~env.selected & finite  # = env.action_mask(), without computing the costs twice
         last = ((env.t == d.n_beams - 1) & d.return_home).float()[:, None]
-        far = 1e3
-
-        def unit(x: torch.Tensor) -> torch.Tensor:
-            return torch.log1p(torch.nan_to_num(x / sigma, posinf=far).clamp(0.0, far)).float()
-
         if env.tour is None:  # the leg from the current node, and the return leg at the end
-            travel, back = unit(d.dist[ar, env.current]), unit(d.dist[ar, :, d.home]) * last
+            travel, back = _unit(d.dist[ar, env.current], sigma), static.back * last
         else:  # what entering the path adds to its length (the path is closed throughout)
-            travel, back = unit(ins), torch.zeros(B, n)
+            travel, back = _unit(ins, sigma), torch.zeros(B, n)
         step = torch.stack([
-            travel, unit(d.score), unit(env.spread_acc), back,
+            travel, static.score, _unit(env.spread_acc, sigma), back,
             ((d.n_beams - env.t).float() / d.n_beams)[:, None].expand(B, n)], dim=-1)
         steps_left = ((d.n_beams - env.t).float() / d.n_beams)[:, None]
         f = self._head(h, ctx, step)
         if self.cfg.residual:  # a bounded correction of the greedy step cost
             f = self.cfg.correction * torch.tanh(f / self.cfg.correction)
-        q = f + self.value(torch.cat([ctx, steps_left], dim=-1))
+        v1, v2 = self.value[0], self.value[2]
+        v = F.linear(torch.relu(F.linear(torch.cat([ctx, steps_left], dim=-1), v1.weight, v1.bias)),
+                     v2.weight, v2.bias)
+        q = f + v
         if self.cfg.residual:
             q = q - self.cfg.reward_scale * torch.where(finite, cost, torch.zeros_like(cost)).float()
         return q.masked_fill(~allowed, float("-inf"))

@@ -52,11 +52,11 @@ def rollout_tensors(net: QNetwork, data: InstanceTensors, tau: float = 0.0,
                     generator: torch.Generator | None = None, deadline: float | None = None
                     ) -> list[list[int]]:
     env = decoding_env(net, data)
-    bias = net.edge_bias(env.d)  # static per instance: computed once per rollout, not per step
+    static = net.static_inputs(env.d)  # fixed over the rollout: computed once, not per step
     while not env.done:
         if deadline is not None and time.perf_counter() >= deadline:
             raise DecodeTimeout(f"wall limit reached after {env.t} of {env.d.n_beams} steps")
-        q = net(env.state(), bias)
+        q = net(env.state(), static)
         env.step(softmax_actions(q, tau, generator) if tau > 0 else q.argmax(dim=1))
     return env.paths()
 
@@ -138,7 +138,7 @@ def backtracking_decode(net: QNetwork, inst: Instance, evals_per_beam: int = BAC
     checked after every evaluation. Returns (sequence, backtracks); the sequence is None when
     the budget ran out or every branch was tried (no path exists)."""
     env = decoding_env(net, stack_instances([inst]))
-    bias = net.edge_bias(env.d)
+    static = net.static_inputs(env.d)
     budget = evals_per_beam * env.d.n_beams
     untried: list[list[int]] = []  # per step taken: its allowed actions not tried yet, best first
     evals = backtracks = 0
@@ -148,7 +148,7 @@ def backtracking_decode(net: QNetwork, inst: Instance, evals_per_beam: int = BAC
                                 f"({backtracks} backtracks)")
         if evals >= budget:
             return None, backtracks
-        q = net(env.state(), bias)[0]
+        q = net(env.state(), static)[0]
         evals += 1
         order = [a for a in torch.argsort(q, descending=True, stable=True).tolist()
                  if math.isfinite(q[a])]

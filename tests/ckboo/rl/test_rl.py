@@ -1,5 +1,6 @@
 """The RL groundwork: environment returns, masking, replay sampling, checkpoints, training."""
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -189,17 +190,44 @@ def test_network_handles_any_size_and_starts_greedy():
     assert int(q.argmax()) == int(torch.where(env.action_mask(), cost, torch.inf).argmin())
 
 
-def test_the_reused_edge_bias_is_contiguous_and_gives_the_same_q_values():
+def test_a_rollouts_static_inputs_are_contiguous_and_give_the_same_q_values():
+    """What a rollout computes once (edge bias, home, dose term, return leg) gives, bit for bit,
+    the Q-values of computing it in every call, at every step."""
     net = QNetwork(SMALL)
     env = BatchEnv(stack_instances([random_instance(2, GeneratorConfig(n_beam_nodes=30, n_beams=6))]))
-    bias = net.edge_bias(env.d)
-    assert bias.is_contiguous()
-    # the layout edge_bias had before: the same values, strided (B, n, n, heads) -> (B, heads, n, n)
-    dist = torch.nan_to_num(env.d.dist.float(), posinf=2.0).clamp(max=2.0)
-    strided = net.edge(torch.stack([dist, env.d.cos], dim=-1)).permute(0, 3, 1, 2)
-    assert not strided.is_contiguous()
+    with torch.no_grad():  # as in decoding (a mask that needs grad takes another kernel)
+        static = net.static_inputs(env.d)
+        assert static.bias.is_contiguous()
+        # the layout edge_bias had before: the same values, strided (B, n, n, heads) -> (B, heads, n, n)
+        dist = torch.nan_to_num(env.d.dist.float(), posinf=2.0).clamp(max=2.0)
+        strided = net.edge(torch.stack([dist, env.d.cos], dim=-1)).permute(0, 3, 1, 2)
+        assert not strided.is_contiguous()
+        while not env.done:
+            q = net(env.state(), static)
+            assert torch.equal(q, net(env.state()))
+            assert torch.equal(q, net(env.state(), dataclasses.replace(static, bias=strided)))
+            env.step(q.argmax(dim=1))
+
+
+def test_attention_block_equals_its_modules_called_in_turn():
+    """The block calls its layers functionally (no nn.Module dispatch); the values must be the
+    modules' own."""
+    torch.manual_seed(0)
+    net = QNetwork(SMALL)
+    blk = net.blocks[0]
+    h = torch.randn(3, 17, SMALL.dim)
+    bias = torch.randn(3, SMALL.heads, 17, 17)
+    B, n, d = h.shape
+    q, k, v = blk.qkv(blk.norm1(h)).view(B, n, 3, blk.heads, d // blk.heads).unbind(2)
+    a = torch.nn.functional.scaled_dot_product_attention(
+        q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=bias)
+    ref = h + blk.out(a.transpose(1, 2).reshape(B, n, d))
+    ref = ref + blk.ff(blk.norm2(ref))
     with torch.no_grad():
-        assert torch.equal(net(env.state(), bias), net(env.state(), strided))
+        assert torch.equal(blk(h, bias), ref.detach())
+        ctx, step = torch.randn(3, 3 * SMALL.dim), torch.randn(3, 17, 5)
+        full = net.head(torch.cat([h, ctx[:, None, :].expand(3, 17, -1), step], dim=-1)).squeeze(-1)
+        assert torch.allclose(net._head(h, ctx, step), full, atol=1e-6)
 
 
 def test_sampled_decoding_is_seeded():
