@@ -158,6 +158,10 @@ class TourState:
 
     # ----- move 3: or-opt of segments of 2 and 3 ------------------------------------------
     def best_or_opt(self) -> tuple[float, tuple]:
+        """The best move of a segment of L = 2 or 3 beams (starting at tour position i) onto
+        edge k, forwards or reversed. Every (i, k) of one L at once as a 2-D array, then the
+        candidates scanned in the order (L, i, forwards before reversed) with the strict
+        EPS-improvement rule, so the move chosen is the one a loop over them would choose."""
         D, t = self.D, self.tour()
         N = len(self.seq)
         ea, eb = t[:-1], t[1:]
@@ -165,23 +169,28 @@ class TourState:
         best = (0.0, ("none",))
         k = np.arange(N + 1)
         for L in (2, 3):
-            for i in range(1, N - L + 2):
-                first, last = t[i], t[i + L - 1]
-                a, b = t[i - 1], t[i + L]
+            i = np.arange(1, N - L + 2)
+            if not i.size:
+                continue
+            first, last, a, b = t[i], t[i + L - 1], t[i - 1], t[i + L]
+            with np.errstate(invalid="ignore"):  # inf - inf where edges are forbidden
                 r = D[a, first] + D[last, b] - D[a, b]
-                if not np.isfinite(r):
-                    continue
-                with np.errstate(invalid="ignore"):  # inf - inf where edges are forbidden
-                    fwd = np.nan_to_num(D[ea, first] + D[last, eb] - base, nan=np.inf)
-                    rev = np.nan_to_num(D[ea, last] + D[first, eb] - base, nan=np.inf)
-                touching = (k >= i - 1) & (k <= i + L - 1)
-                fwd = np.where(touching, np.inf, fwd)
-                rev = np.where(touching, np.inf, rev)
-                for vals, reverse in ((fwd, False), (rev, True)):
-                    kk = int(np.argmin(vals))
-                    d = vals[kk] - r
+                fwd = D[ea[None, :], first[:, None]] + D[last[:, None], eb[None, :]] - base[None, :]
+                rev = D[ea[None, :], last[:, None]] + D[first[:, None], eb[None, :]] - base[None, :]
+            # nan (inf - inf, forbidden) is never chosen; a segment cannot go onto an edge that
+            # touches it
+            fwd = np.nan_to_num(fwd, nan=np.inf, copy=False)
+            rev = np.nan_to_num(rev, nan=np.inf, copy=False)
+            touching = (k[None, :] >= i[:, None] - 1) & (k[None, :] <= i[:, None] + L - 1)
+            fwd[touching] = np.inf
+            rev[touching] = np.inf
+            kf, kr = fwd.argmin(axis=1), rev.argmin(axis=1)
+            rows = np.arange(i.size)
+            df, dr = fwd[rows, kf] - r, rev[rows, kr] - r
+            for j in np.flatnonzero(np.isfinite(r) & ((df < -EPS) | (dr < -EPS))).tolist():
+                for d, kk, reverse in ((df[j], kf[j], False), (dr[j], kr[j], True)):
                     if d < best[0] - EPS:
-                        best = (float(d), ("oropt", i, L, kk, reverse))
+                        best = (float(d), ("oropt", int(i[j]), L, int(kk), reverse))
         return best
 
     def _apply(self, move: tuple, delta: float) -> None:
