@@ -37,6 +37,59 @@ def test_incremental_costs_match_the_evaluator(ret, frac):
     assert all(v > 0 for k, v in applied.items() if k != "relocate"), applied
 
 
+def _or_opt_by_loop(st: TourState) -> tuple[float, tuple]:
+    """The or-opt scan one segment at a time, as it was written before it was vectorized."""
+    D, t = st.D, st.tour()
+    N = len(st.seq)
+    ea, eb = t[:-1], t[1:]
+    base = D[ea, eb]
+    best = (0.0, ("none",))
+    k = np.arange(N + 1)
+    for L in (2, 3):
+        for i in range(1, N - L + 2):
+            first, last = t[i], t[i + L - 1]
+            a, b = t[i - 1], t[i + L]
+            r = D[a, first] + D[last, b] - D[a, b]
+            if not np.isfinite(r):
+                continue
+            with np.errstate(invalid="ignore"):
+                fwd = np.nan_to_num(D[ea, first] + D[last, eb] - base, nan=np.inf)
+                rev = np.nan_to_num(D[ea, last] + D[first, eb] - base, nan=np.inf)
+            touching = (k >= i - 1) & (k <= i + L - 1)
+            for vals, reverse in ((np.where(touching, np.inf, fwd), False),
+                                  (np.where(touching, np.inf, rev), True)):
+                kk = int(np.argmin(vals))
+                d = vals[kk] - r
+                if d < best[0] - 1e-12:
+                    best = (float(d), ("oropt", i, L, kk, reverse))
+    return best
+
+
+@pytest.mark.parametrize("ret", [True, False])
+@pytest.mark.parametrize("frac", [0.0, 0.3])
+def test_or_opt_chooses_the_move_the_loop_chooses(ret, frac):
+    """The same delta and the same move (segment, length, edge, direction) as the one-segment-
+    at-a-time scan, ties and forbidden edges included, along a descent with kicks."""
+    inst = random_instance(5, GeneratorConfig(n_beam_nodes=40, n_beams=12, return_home=ret))
+    if frac:
+        inst = _with_forbidden(inst, frac, seed=4)
+    start = cheapest_insertion(inst)
+    if start is None:
+        start = list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence)
+    st = TourState(inst, start)
+    rng = np.random.default_rng(1)
+    taken = 0
+    for _ in range(40):
+        got, want = st.best_or_opt(), _or_opt_by_loop(st)
+        assert got == want
+        if got[1][0] != "none":
+            st._apply(got[1], got[0])
+            taken += 1
+        else:
+            st.kick(rng, 3)
+    assert taken > 0
+
+
 def test_never_worse_than_greedy_start_feasible_and_deterministic():
     for seed in range(4):
         inst = random_instance(30 + seed, GeneratorConfig(n_beam_nodes=50, n_beams=12))
