@@ -349,17 +349,22 @@ def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n, obj_scale: fl
     t = cp.Variable(B.shape[0])
     d = cp.Variable(P.shape[0])
     cons = [d == (P / rx) @ x + (S / rx) @ t, t == B @ x]
-    obj = []
-    for p, idx, w in terms:
-        if not idx.size:
-            continue
-        thr = p.threshold_gy / rx
-        r = cp.Variable(idx.size, nonneg=True)  # the positive part, as a linear epigraph
-        cons.append(r >= (thr - d[idx]) if p.kind == "under" else r >= (d[idx] - thr))
-        obj.append(p.weight * cp.sum_squares(cp.multiply(np.sqrt(w), r)))
-    obj.append(mu * cp.sum(x))
+    obj = [mu * cp.sum(x)]
+    live = [(p, idx, w) for p, idx, w in terms if idx.size]
+    if live:
+        # every term's positive part in one vector r >= 0, as a linear epigraph; the weights
+        # and the smoothing enter as quadratic forms Clarabel takes as they are (sum_squares
+        # of an expression would add one auxiliary variable per row: 3,400 on patient2)
+        r = cp.Variable(sum(idx.size for _, idx, _ in live), nonneg=True)
+        start = 0
+        for p, idx, _ in live:
+            thr, part = p.threshold_gy / rx, r[start:start + idx.size]
+            cons.append(part >= (thr - d[idx]) if p.kind == "under" else part >= (d[idx] - thr))
+            start += idx.size
+        weights = np.concatenate([p.weight * w for p, _, w in live])
+        obj.append(cp.quad_form(r, cp.psd_wrap(sp.diags(weights, format="csc"))))
     if Dm.shape[0]:
-        obj.append(sw * cp.sum_squares(Dm @ x))
+        obj.append(cp.quad_form(x, cp.psd_wrap(sp.csc_matrix(sw * (Dm.T @ Dm)))))
     cons += [d[idx] <= lim / rx for idx, lim in hard if idx.size]
     if upper is not None:
         cons.append(x <= upper)
