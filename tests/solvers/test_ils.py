@@ -10,16 +10,22 @@ from solvers.ils import TourState, best_order, cheapest_insertion, polish
 from tests.solvers.test_baselines import _with_forbidden
 
 
-@pytest.mark.parametrize("ret", [True, False])
-@pytest.mark.parametrize("frac", [0.0, 0.3])
-def test_incremental_costs_match_the_evaluator(ret, frac):
-    inst = random_instance(21, GeneratorConfig(n_beam_nodes=40, n_beams=12, return_home=ret))
+def _tour_state(seed: int, ret: bool, frac: float, forbid_seed: int):
+    """A 40-node, 12-beam instance (a share ``frac`` of its edges forbidden) and the local
+    search's state at its cheapest-insertion start (the heuristic's where insertion fails)."""
+    inst = random_instance(seed, GeneratorConfig(n_beam_nodes=40, n_beams=12, return_home=ret))
     if frac:
-        inst = _with_forbidden(inst, frac, seed=2)
+        inst = _with_forbidden(inst, frac, seed=forbid_seed)
     start = cheapest_insertion(inst)
     if start is None:
         start = list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence)
-    st = TourState(inst, start)
+    return inst, TourState(inst, start)
+
+
+@pytest.mark.parametrize("ret", [True, False])
+@pytest.mark.parametrize("frac", [0.0, 0.3])
+def test_incremental_costs_match_the_evaluator(ret, frac):
+    inst, st = _tour_state(21, ret, frac, forbid_seed=2)
     rng = np.random.default_rng(0)
     applied = {"exchange": 0, "relocate": 0, "2opt": 0, "oropt": 0}
     for _ in range(60):
@@ -70,13 +76,7 @@ def _or_opt_by_loop(st: TourState) -> tuple[float, tuple]:
 def test_or_opt_chooses_the_move_the_loop_chooses(ret, frac):
     """The same delta and the same move (segment, length, edge, direction) as the one-segment-
     at-a-time scan, ties and forbidden edges included, along a descent with kicks."""
-    inst = random_instance(5, GeneratorConfig(n_beam_nodes=40, n_beams=12, return_home=ret))
-    if frac:
-        inst = _with_forbidden(inst, frac, seed=4)
-    start = cheapest_insertion(inst)
-    if start is None:
-        start = list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence)
-    st = TourState(inst, start)
+    _, st = _tour_state(5, ret, frac, forbid_seed=4)
     rng = np.random.default_rng(1)
     taken = 0
     for _ in range(40):
