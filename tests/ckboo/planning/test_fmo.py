@@ -141,6 +141,11 @@ def test_clarabel_working_set_reaches_the_full_problems_optimum(mini_patient):
     assert ws.last_stats["working_terms"][-1] < full.last_stats["working_terms"][0]
     # accepted within working_set_tol (+ Clarabel's gap) of the full optimum, as certified
     assert ws.last_stats["certified_gap"] <= base.working_set_tol + 1e-6
+    # the lower bound is one: below the full problem's optimum and below what L-BFGS-B reaches
+    bound = ws.last_stats["lower_bound"]
+    assert bound <= full.last_objective
+    lb, _, _ = _solve_once(mini_patient, replace(base, backend="lbfgs"), beams)
+    assert bound <= lb.last_objective <= bound * (1 + 1e-3)  # certified within 0.1 %
     assert ws.last_objective == pytest.approx(full.last_objective, rel=base.working_set_tol + 1e-6)
 
 
