@@ -24,6 +24,7 @@ Linear layers use Xavier-uniform initialization with gain sqrt(2) (paper 4.3).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass
 
@@ -39,6 +40,14 @@ _FAR = 1e3  # log1p-compressed step features are clipped at this many typical st
 def _unit(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     """A cost in units of the instance's typical step cost, log-compressed and bounded."""
     return torch.log1p(torch.nan_to_num(x / sigma, posinf=_FAR).clamp(0.0, _FAR)).float()
+
+
+def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
+    """Linear and ReLU modules applied in turn, called functionally: the same kernels as calling
+    the modules, without nn.Module's per-call dispatch (~7 % of a greedy rollout)."""
+    for layer in layers:
+        x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else torch.relu(x)
+    return x
 
 
 @dataclass(frozen=True)
@@ -80,10 +89,9 @@ class AttentionBlock(nn.Module):
         self.ff = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(), nn.Linear(ffn, dim))
 
     def forward(self, h: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        # functional calls on the modules' own parameters: the same kernels as calling the
-        # modules, without nn.Module's per-call dispatch (~7 % of a greedy rollout)
+        # functional calls on the modules' own parameters (see _mlp)
         B, n, d = h.shape
-        n1, n2, ff1, ff2 = self.norm1, self.norm2, self.ff[0], self.ff[2]
+        n1, n2 = self.norm1, self.norm2
         x = F.layer_norm(h, n1.normalized_shape, n1.weight, n1.bias, n1.eps)
         q, k, v = F.linear(x, self.qkv.weight, self.qkv.bias).view(
             B, n, 3, self.heads, d // self.heads).unbind(2)
@@ -91,7 +99,7 @@ class AttentionBlock(nn.Module):
                                            attn_mask=bias)
         h = h + F.linear(a.transpose(1, 2).reshape(B, n, d), self.out.weight, self.out.bias)
         x = F.layer_norm(h, n2.normalized_shape, n2.weight, n2.bias, n2.eps)
-        return h + F.linear(torch.relu(F.linear(x, ff1.weight, ff1.bias)), ff2.weight, ff2.bias)
+        return h + _mlp(x, self.ff)
 
 
 class QNetwork(nn.Module):
@@ -124,9 +132,7 @@ class QNetwork(nn.Module):
         w = first.weight
         z = (F.linear(h, w[:, :dim]) + F.linear(ctx, w[:, dim:dim + ctx.shape[-1]], first.bias)[:, None, :]
              + F.linear(step, w[:, dim + ctx.shape[-1]:]))
-        for layer in self.head[2::2]:  # ReLU, Linear, ... : the rest of the MLP, functionally
-            z = F.linear(torch.relu(z), layer.weight, layer.bias)
-        return z.squeeze(-1)
+        return _mlp(z, itertools.islice(self.head, 1, None)).squeeze(-1)
 
     def edge_bias(self, d) -> torch.Tensor:
         """(B, heads, n, n) attention bias from the instance's edges (static: a rollout reuses it).
@@ -183,10 +189,7 @@ class QNetwork(nn.Module):
         f = self._head(h, ctx, step)
         if self.cfg.residual:  # a bounded correction of the greedy step cost
             f = self.cfg.correction * torch.tanh(f / self.cfg.correction)
-        v1, v2 = self.value[0], self.value[2]
-        v = F.linear(torch.relu(F.linear(torch.cat([ctx, steps_left], dim=-1), v1.weight, v1.bias)),
-                     v2.weight, v2.bias)
-        q = f + v
+        q = f + _mlp(torch.cat([ctx, steps_left], dim=-1), self.value)
         if self.cfg.residual:
             q = q - self.cfg.reward_scale * torch.where(finite, cost, torch.zeros_like(cost)).float()
         return q.masked_fill(~allowed, float("-inf"))
