@@ -276,11 +276,13 @@ def _solve_working_set(P, S, B, terms, rx, proto, Dm, hard, upper, x0, fg, dose,
     plan; with 0 iterations ``x0`` itself): it only decides which rows
     Clarabel sees first, never the answer, which the check above certifies on its own."""
     n = P.shape[1]
-    x0 = np.ones(n) if x0 is None else x0
-    if proto.predictor_iter > 0:
-        x0, _, _ = _solve_lbfgs(fg, n, upper, x0, proto.predictor_iter)
-    d = dose(np.clip(x0, 0.0, upper))
-    f = fg(np.clip(x0, 0.0, upper))[0]  # >= min F: Clarabel's objective is scaled by it
+    x0 = np.clip(np.ones(n) if x0 is None else x0, 0.0, upper)
+    if proto.predictor_iter > 0:  # its F comes with it (L-BFGS-B keeps x0 within the bounds)
+        x0, _, f = _solve_lbfgs(fg, n, upper, x0, proto.predictor_iter)
+    else:
+        f = fg(x0)[0]
+    f = float(f)  # >= min F: Clarabel's objective is scaled by it
+    d = dose(x0)
     sparse_row = P.getnnz(axis=1) <= proto.sparse_row_share * n
 
     def near(d_rows: np.ndarray, idx: np.ndarray, kind: str, level: float) -> np.ndarray:
