@@ -180,5 +180,7 @@ def set_margin_loss(q: torch.Tensor, expert: torch.Tensor, margin: float) -> tor
     the order within the set. (The one-action loss would push apart beams that are equally
     right, and pull the network off the cheapest step it starts from.)"""
     bonus = torch.where(expert, torch.zeros_like(q), torch.full_like(q, margin))
+    top = (q + bonus).max(dim=1).values
     best_in = q.masked_fill(~expert, float("-inf")).max(dim=1).values
-    return (q + bonus).max(dim=1).values - best_in
+    # a row with no expert beam left to take (a DAgger state cut off from the set): no label
+    return top - torch.where(expert.any(dim=1), best_in, top)

@@ -119,6 +119,13 @@ class Args:
     demo_batch: int = 32  # demonstration transitions in every update, beside ``batch`` own ones
     margin: float = 0.01  # scaled reward units: about a fifth of one step cost
     margin_weight: float = 1.0
+    set_margin: bool = False  # the margin asks for the expert's remaining set, not its next beam
+    # DAgger (Ross et al. 2011) with the expert's set as the label: every self-play round also
+    # replays one demonstration round's instances by the current policy (softmax at the round's
+    # tau) and adds those states to the demonstrations, each labelled with the expert's beams it
+    # has not visited yet (the set margin), so that the network learns to come back to the
+    # expert's set from its own mistakes, not only to follow the expert's own states
+    dagger: bool = False
     pretrain_updates: int = 1500  # 3000 plateaued at ~2500 at 100 nodes; the family costs 2x per update
     workers: int = 2  # processes for the demonstrations
     threads: int = 2  # torch threads (1 leaves a core free: 2 beside a busy process run ~4x slower)
@@ -135,9 +142,11 @@ class Round:
     under a prioritized replay of their own."""
 
     def __init__(self, d: InstanceTensors, seq: np.ndarray, rewards: np.ndarray, n_step: int,
-                 alpha: float):
+                 alpha: float, expert: np.ndarray | None = None):
         self.d = d
+        self.seq = seq
         B, N = seq.shape
+        self.expert = seq if expert is None else expert  # a demonstration's label: the expert's path
         self.replay = PrioritizedReplay(B * N, {
             "row": ((), np.int64), "prefix": ((N,), np.int64), "t": ((), np.int64),
             "action": ((), np.int64), "ret": ((), np.float32), "t_next": ((), np.int64)}, alpha=alpha)
@@ -179,11 +188,27 @@ def transitions(rows: np.ndarray, seq: np.ndarray, rewards: np.ndarray, n_step: 
     return out
 
 
+def remaining_expert_set(q: torch.Tensor, prefix: torch.Tensor, t: torch.Tensor, expert: torch.Tensor
+                         ) -> torch.Tensor:
+    """(B, n) mask of the expert path's beams (``expert``, (B, N)) that the state's prefix (its
+    first ``t`` beams) has not visited and that can still be taken (finite Q: not forbidden from
+    here). On the expert's own states this is exactly the rest of its path."""
+    rows = torch.arange(len(t))[:, None]
+    before = torch.arange(prefix.shape[1])[None, :] < t[:, None]
+    mask = torch.zeros_like(q, dtype=torch.bool)
+    mask[rows.expand_as(expert), expert] = True
+    mask[rows.expand_as(prefix)[before], prefix[before]] = False
+    return mask & torch.isfinite(q)
+
+
 def ratio_to(objs: np.ndarray, ref: np.ndarray) -> float:
     return float(np.mean(objs / ref))
 
 
 def train(a: Args) -> dict:
+    if a.dagger and not (a.set_margin or a.insert):
+        raise ValueError("--dagger true labels a state with the expert's remaining set: it needs "
+                         "--set-margin true (or --insert true)")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(a.seed)
@@ -242,6 +267,7 @@ def train(a: Args) -> dict:
         for k, c in enumerate(chunks):
             part = demos[k * a.n_envs:(k + 1) * a.n_envs]
             demo_rounds.append(play_back(c, np.array([x.sequence for x in part])))
+    expert_rounds = list(demo_rounds)  # the expert's own states; DAgger rounds join demo_rounds
     own: list[Round] = []
     best = min([r.get("score", r["val_mean"]) for r in log], default=float("inf"))
     bar = tqdm(total=a.rounds, initial=rounds_played, desc="self-play", unit="round")
@@ -273,10 +299,9 @@ def train(a: Args) -> dict:
             q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
             y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
         loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
-        if demo and cfg.insert:  # the expert's decision: the beams it has still to place
-            later = torch.arange(N)[None, :] >= torch.as_tensor(b["t"])[:, None]
-            expert = torch.zeros_like(q_all, dtype=torch.bool)
-            expert[torch.arange(len(act))[:, None].expand_as(prefix)[later], prefix[later]] = True
+        if demo and (cfg.insert or a.set_margin):  # the expert's decision: the beams still to place
+            expert = remaining_expert_set(q_all, prefix, torch.as_tensor(b["t"]),
+                                          torch.as_tensor(rnd.expert[b["row"]]))
             loss = loss + a.margin_weight * set_margin_loss(q_all, expert, a.margin).mean()
         elif demo:
             loss = loss + a.margin_weight * margin_loss(q_all, act, a.margin).mean()
@@ -319,7 +344,7 @@ def train(a: Args) -> dict:
     while True:
         elapsed = time.perf_counter() - t0
         progress = min(1.0, rounds_played / max(1, a.rounds))
-        finished = rounds_played >= a.rounds or elapsed >= budget
+        finished = (rounds_played >= a.rounds and pretrain_left <= 0) or elapsed >= budget
         due = pretrain_left <= 0 and (rounds_played % a.eval_every_rounds == 0 or finished)
         if due and evaluated_at != rounds_played:
             evaluated_at = rounds_played
@@ -360,6 +385,16 @@ def train(a: Args) -> dict:
             own.append(Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha))
             if len(own) > a.replay_rounds:
                 own.pop(0)
+            if a.dagger and expert_rounds:  # ---- the policy's own states, the expert's labels ----
+                drnd = expert_rounds[(rounds_played - 1) % len(expert_rounds)]
+                env = BatchEnv(drnd.d, reward_scale=a.reward_scale, insert=cfg.insert)
+                rewards = torch.zeros(len(drnd.seq), drnd.d.n_beams, dtype=torch.float64)
+                with torch.no_grad():
+                    while not env.done:
+                        t = env.t
+                        rewards[:, t] = env.step(softmax_actions(net(env.state()), tau, g))
+                demo_rounds.append(Round(drnd.d, env.sequence.numpy(), rewards.numpy(), a.n_step,
+                                         a.alpha, expert=drnd.expert))
             # ---- learn ----
             for _ in range(a.updates_per_round):
                 loss_val = learn(beta, use_own=True)

@@ -255,14 +255,15 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
         load_checkpoint(tmp_path / "missing.pt")
 
 
-@pytest.mark.parametrize("insert, reorder", [(False, True), (True, False)])
-def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, insert, reorder):
+@pytest.mark.parametrize("insert, reorder, dagger", [(False, True, False), (True, False, False),
+                                                     (False, True, True)])
+def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, insert, reorder, dagger):
     from ckboo.training.train_dqn import Args, train
 
     s = train(Args(rounds=3, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=4,
                    updates_per_round=5, eval_every_rounds=2, val_size=4, family_val_size=3,
                    replay_rounds=4, n_demos=8, demo_max_stall=2, pretrain_updates=10, workers=1,
-                   insert=insert, reorder=reorder))
+                   insert=insert, reorder=reorder, set_margin=dagger, dagger=dagger))
     net, _ = load_checkpoint(tmp_path / "best.pt")
     assert net.cfg.insert is insert
     assert s["demonstrations"] == 8 and np.isfinite(s["demonstration_mean"])
@@ -274,6 +275,45 @@ def test_tiny_training_run_over_the_family_learns_and_checkpoints(tmp_path, inse
     _, meta = load_checkpoint(tmp_path / "best.pt")
     # the domain covers every instance trained on (8 demonstrations + 12 episodes)
     assert meta["domain_count"] >= 8 and meta["domain"]["nodes"][0] <= meta["domain"]["nodes"][1]
+
+
+def test_zero_rounds_pretrains_on_the_demonstrations_and_scores_once(tmp_path):
+    """``--rounds 0`` is pre-training alone (how a demonstration-loss change is compared):
+    it must still pre-train, evaluate and write its checkpoint, not stop before it starts."""
+    from ckboo.training.train_dqn import Args, train
+
+    s = train(Args(rounds=0, out=str(tmp_path), dim=16, heads=2, layers=1, ffn=32, n_envs=4,
+                   val_size=4, family_val_size=3, n_demos=8, demo_max_stall=2, pretrain_updates=6,
+                   workers=1, set_margin=True))
+    assert s["episodes"] == 0 and s["updates"] == 6 and s["rounds"] == 0
+    assert len((tmp_path / "train_log.csv").read_text().splitlines()) == 2
+    assert (tmp_path / "best.pt").exists()
+
+
+def test_the_expert_label_of_a_state_is_its_unvisited_reachable_expert_beams():
+    from ckboo.training.train_dqn import remaining_expert_set
+
+    q = torch.zeros(2, 6)
+    q[1, 4] = float("-inf")  # forbidden from where the second state stands
+    expert = torch.tensor([[0, 1, 2], [0, 1, 4]])
+    # row 0: the expert's own state after two steps; row 1: a DAgger state that went 5, 0
+    prefix = torch.tensor([[0, 1, 2], [5, 0, 3]])
+    mask = remaining_expert_set(q, prefix, torch.tensor([2, 2]), expert)
+    assert mask[0].nonzero().flatten().tolist() == [2]
+    assert mask[1].nonzero().flatten().tolist() == [1]  # 0 visited, 4 unreachable, 5 not the expert's
+    with pytest.raises(ValueError, match="--set-margin true"):
+        from ckboo.training.train_dqn import Args, train
+        train(Args(dagger=True))
+
+
+def test_set_margin_loss_gives_no_label_to_a_state_with_no_expert_beam_left():
+    from ckboo.training.demonstrations import set_margin_loss
+
+    q = torch.tensor([[1.0, 0.5, 0.2]], requires_grad=True)
+    loss = set_margin_loss(q, torch.zeros(1, 3, dtype=torch.bool), 0.01)
+    assert loss.item() == 0.0
+    loss.sum().backward()
+    assert torch.isfinite(q.grad).all()
 
 
 def test_td_updates_decrease_the_loss_on_a_fixed_batch():
