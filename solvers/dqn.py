@@ -117,15 +117,17 @@ class DqnGreedy(_CheckpointSolver):
     (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k.
 
     ``reorder=True`` (the default since the checkpoint was retrained on the final pool with
-    ``train_dqn --reorder true``) keeps the network's beams and puts them in an order no 2-opt
-    or or-opt move improves (:func:`solvers.ils.best_order`; with ``augment``, every view's rollout before
-    the best is kept). The set is the network's decision; the order of 25 points is a small
-    path problem that a local search settles in milliseconds, and the paper's MDP, which only
-    appends, cannot repair it: on validation the shipped checkpoint's plain rollout is 10.4 %
-    above the best known, its own beams reordered 5.2 % (the previous checkpoint: 8.6 % and
-    4.9 %; ``solvers/checkpoints/README.md``). The row's ``extras['rollout_objective']`` and
-    ``extras['rollout_sequence']`` are the plain rollout's (the paper's method,
-    ``reorder=False``), so it can be recomputed from the exported row.
+    ``train_dqn --reorder true``) keeps the network's beams and puts them in the best of the
+    orders that relocation, 2-opt and or-opt reach from the rollout's order and from four
+    classical constructions of a path through the same beams
+    (:func:`solvers.ils.best_order` with ``multistart``; with ``augment``, every view's rollout
+    before the best is kept). The set is the network's decision; the order of 25 points is a
+    small path problem that a local search settles in milliseconds, and the paper's MDP, which
+    only appends, cannot repair it: on validation the shipped checkpoint's plain rollout is
+    10.4 % above the best known, its own beams descended from the rollout's order 5.0 %, the
+    best of the five descents 4.4 % (``solvers/checkpoints/README.md``). The row's
+    ``extras['rollout_objective']`` and ``extras['rollout_sequence']`` are the plain rollout's
+    (the paper's method, ``reorder=False``), so it can be recomputed from the exported row.
 
     A greedy walk that runs into a forbidden-edge dead end backtracks in the network's Q order
     (:func:`ckboo.rl.policy.backtracking_decode`, a work budget); ``extras['backtracks']`` says
@@ -177,7 +179,7 @@ class DqnGreedy(_CheckpointSolver):
         if self.reorder:
             extras["rollout_objective"] = evaluate(instance, seqs[0]).total
             extras["rollout_sequence"] = " ".join(map(str, seqs[0]))
-            seqs = [best_order(instance, s, deadline) for s in seqs]
+            seqs = [best_order(instance, s, deadline, multistart=True) for s in seqs]
         if self.augment > 1:
             totals = objective_of([instance] * len(seqs), seqs)
             seq = seqs[int(np.argmin(totals))]  # the first of equals: deterministic

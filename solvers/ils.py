@@ -117,9 +117,27 @@ class TourState:
             if delta[m, p] < best[0] - EPS:
                 k = -1 if use_bridge[m, p] else int(other_k[m, p])
                 best = (float(delta[m, p]), ("exchange", int(p), int(X[m]), k))
-        # relocation of each selected beam to its best other edge
+        reloc = self._best_relocation(t, r, base)
+        if reloc[0] < best[0] - EPS:
+            best = reloc
+        return best
+
+    def best_relocation(self) -> tuple[float, tuple]:
+        """The best move of one beam to another edge of the tour (or-opt of a segment of 1): an
+        order move, so ``best_order`` uses it too."""
+        D, t = self.D, self.tour()
+        with np.errstate(invalid="ignore"):
+            r = D[t[:-2], t[1:-1]] + D[t[1:-1], t[2:]] - D[t[:-2], t[2:]]
+        reloc = self._best_relocation(t, r, D[t[:-1], t[1:]])
+        return reloc if reloc[0] < -EPS else (0.0, ("none",))
+
+    def _best_relocation(self, t: np.ndarray, r: np.ndarray, base: np.ndarray) -> tuple[float, tuple]:
+        """Relocation of each selected beam to its best other edge; ``r`` is each position's
+        tour saving when removed, ``base`` each edge's length."""
+        D, s = self.D, t[1:-1]
+        N = s.size
         with np.errstate(invalid="ignore"):  # inf - inf where edges are forbidden
-            insS = D[np.ix_(s, ea)] + D[np.ix_(s, eb)] - base  # N x (N+1)
+            insS = D[np.ix_(s, t[:-1])] + D[np.ix_(s, t[1:])] - base  # N x (N+1)
         insS[np.isnan(insS)] = np.inf
         rows = np.arange(N)
         insS[rows, rows] = np.inf
@@ -127,9 +145,7 @@ class TourState:
         kk = np.argmin(insS, axis=1)
         reloc = -r + insS[rows, kk]
         p = int(np.argmin(reloc))
-        if reloc[p] < best[0] - EPS:
-            best = (float(reloc[p]), ("relocate", p, int(s[p]), int(kk[p])))
-        return best
+        return float(reloc[p]), ("relocate", p, int(s[p]), int(kk[p]))
 
     def _apply_exchange(self, p: int, x: int, k: int) -> None:
         if k < 0:
@@ -213,12 +229,13 @@ class TourState:
 
     def descend(self, deadline: float | None = None, *, order_only: bool = False) -> int:
         """Best improvement until no move improves; returns the number of moves made.
-        ``order_only`` keeps the set of beams and improves only their order (2-opt, or-opt)."""
+        ``order_only`` keeps the set of beams and improves only their order (relocation of one
+        beam, 2-opt, or-opt of 2 and 3)."""
         moves = 0
         while deadline is None or time.perf_counter() < deadline:
             cands = [self.best_two_opt(), self.best_or_opt()]
-            if not order_only:
-                cands.insert(0, self.best_exchange())  # first: it wins ties, as it always has
+            # first: it wins ties, as it always has (the exchange move includes relocation)
+            cands.insert(0, self.best_relocation() if order_only else self.best_exchange())
             delta, move = min(cands, key=lambda c: c[0])
             if move[0] == "none" or delta >= -EPS:
                 break
@@ -268,15 +285,72 @@ def cheapest_insertion(instance: Instance) -> list[int] | None:
     return st.seq
 
 
-def best_order(instance: Instance, sequence: Sequence[int], deadline: float | None = None
-               ) -> list[int]:
-    """The beams of ``sequence`` in an order that no 2-opt or or-opt move improves (the set is
-    kept, so the dose and spread terms are too; only travel can fall). A feasible order stays
-    feasible: a move over a forbidden edge costs infinity and is never taken. Deterministic.
-    The descent stops early at ``deadline`` (perf_counter seconds) with the best order so far."""
+def best_order(instance: Instance, sequence: Sequence[int], deadline: float | None = None, *,
+               multistart: bool = False) -> list[int]:
+    """The beams of ``sequence`` in an order that no order move improves (relocation of one
+    beam, 2-opt, or-opt of 2 and 3; the set is kept, so the dose and spread terms are too; only
+    travel can fall). A feasible order stays feasible: a move over a forbidden edge costs
+    infinity and is never taken. Deterministic. The descent stops early at ``deadline``
+    (perf_counter seconds) with the best order so far.
+
+    ``multistart`` descends from four more orders of the same beams (cheapest insertion in the
+    given order and in its reverse, farthest insertion, nearest neighbour from home; a feasible
+    one only) and keeps the best, the given order's on ties. Why: from the order a rollout
+    appended its beams in, the descent often stops in a poor order of a good set (validation:
+    the network's beams descended from its own order are 5.0 % above the best known; the best of
+    the five descents 4.4 %; the best of 100 random restarts 0.9 points below the first)."""
     st = TourState(instance, sequence)
     st.descend(deadline, order_only=True)
-    return list(st.seq)
+    best, best_cost = list(st.seq), st.cost
+    if not multistart or len(best) < 3:
+        return best
+    for start in _order_starts(st, best):
+        if deadline is not None and time.perf_counter() >= deadline:
+            break
+        st.set_sequence(start)
+        if not math.isfinite(st.cost):  # the construction had to use a forbidden edge
+            continue
+        st.descend(deadline, order_only=True)
+        if st.cost < best_cost - EPS:
+            best, best_cost = list(st.seq), st.cost
+    return best
+
+
+def _order_starts(st: TourState, beams: list[int]) -> list[list[int]]:
+    """Classical constructions of a path through ``beams`` from home (to home, or open): the
+    starts of :func:`best_order`'s multistart."""
+    D, home = st.D, st.inst.home
+
+    def inserted(order: Sequence[int]) -> list[int]:  # each beam where it lengthens the path least
+        path: list[int] = []
+        for x in order:
+            t = np.array([home, *path, st.end])
+            with np.errstate(invalid="ignore"):
+                c = np.nan_to_num(D[t[:-1], x] + D[x, t[1:]] - D[t[:-1], t[1:]], nan=np.inf)
+            path.insert(int(np.argmin(c)), int(x))
+        return path
+
+    def farthest_first() -> list[int]:  # the next beam: the farthest from home and those so far
+        left = np.asarray(beams)
+        near = np.nan_to_num(D[home, left], posinf=1e18)
+        order = []
+        while left.size:
+            k = int(np.argmax(near))
+            order.append(int(left[k]))
+            left, near = np.delete(left, k), np.delete(near, k)
+            near = np.minimum(near, np.nan_to_num(D[order[-1], left], posinf=1e18))
+        return order
+
+    def nearest_neighbour() -> list[int]:
+        left, cur, out = list(beams), home, []
+        while left:
+            x = min(left, key=lambda y: D[cur, y])
+            out.append(x)
+            left.remove(x)
+            cur = x
+        return out
+
+    return [inserted(beams), inserted(beams[::-1]), inserted(farthest_first()), nearest_neighbour()]
 
 
 def _feasible_start(instance: Instance, tracker: Tracker) -> list[int]:

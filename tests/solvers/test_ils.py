@@ -144,4 +144,28 @@ def test_best_order_keeps_the_set_and_reaches_an_order_optimum(ret, frac):
     assert a.dose == pytest.approx(b.dose) and a.spread == pytest.approx(b.spread)
     st = TourState(inst, out)  # no order move improves it
     assert st.best_two_opt()[1] == ("none",) and st.best_or_opt()[1] == ("none",)
+    assert st.best_relocation()[1] == ("none",)
     assert best_order(inst, shuffled) == out  # deterministic
+    multi = best_order(inst, shuffled, multistart=True)  # the same beams, never worse, order-optimal
+    assert sorted(multi) == sorted(shuffled) and best_order(inst, shuffled, multistart=True) == multi
+    m = evaluate(inst, multi)
+    assert m.feasible and m.total <= a.total + 1e-12 and m.spread == pytest.approx(b.spread)
+    st = TourState(inst, multi)
+    assert {st.best_two_opt()[1], st.best_or_opt()[1], st.best_relocation()[1]} == {("none",)}
+
+
+def test_order_descent_relocates_a_single_beam():
+    """Relocation of one beam is an order move: the order-only descent must find a beam that
+    sits at the wrong end of the path (2-opt and or-opt of 2-3 beams cannot move it alone)."""
+    inst = random_instance(5, GeneratorConfig(n_beam_nodes=30, n_beams=8, return_home=False))
+    order = best_order(inst, list(make_solver("heuristic").solve(inst, Stop(time_limit_s=5), 0).sequence))
+    st = TourState(inst, order)
+    for p in range(len(order)):  # move each beam elsewhere: the descent always repairs it
+        for k in range(len(order)):
+            moved = order[:p] + order[p + 1:]
+            moved.insert(k, order[p])
+            if evaluate(inst, moved).total <= evaluate(inst, order).total + 1e-12:
+                continue
+            st.set_sequence(moved)
+            reloc = st.best_relocation()
+            assert reloc[0] < 0 and reloc[1][0] == "relocate"
