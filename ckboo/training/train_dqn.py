@@ -279,7 +279,7 @@ def train(a: Args) -> dict:
         net.eval()
         seqs = greedy_decode(net, val + fam_val)
         if a.reorder:
-            seqs = [best_order(i, q) for i, q in zip(val + fam_val, seqs, strict=True)]
+            seqs = [best_order(i, q, multistart=True) for i, q in zip(val + fam_val, seqs, strict=True)]
         objs = objective_of(val + fam_val, seqs)
         net.train()
         return float(objs[:len(val)].mean()), ratio_to(objs, heur_ref)
