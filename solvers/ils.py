@@ -194,9 +194,9 @@ class TourState:
                 fwd = D[ea[None, :], first[:, None]] + D[last[:, None], eb[None, :]] - base[None, :]
                 rev = D[ea[None, :], last[:, None]] + D[first[:, None], eb[None, :]] - base[None, :]
             # nan (inf - inf, forbidden) is never chosen; a segment cannot go onto an edge that
-            # touches it
-            fwd = np.nan_to_num(fwd, nan=np.inf, copy=False)
-            rev = np.nan_to_num(rev, nan=np.inf, copy=False)
+            # touches it (a mask, not np.nan_to_num: that is a quarter of an order descent)
+            fwd[np.isnan(fwd)] = np.inf
+            rev[np.isnan(rev)] = np.inf
             touching = (k[None, :] >= i[:, None] - 1) & (k[None, :] <= i[:, None] + L - 1)
             fwd[touching] = np.inf
             rev[touching] = np.inf
