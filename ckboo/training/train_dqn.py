@@ -35,10 +35,10 @@ scored on the fixed 100 validation instances next to random (best, worst, mean o
 heuristic and the demonstrator, and on ``family_val_size`` in-family validation draws (their
 own seeds); the checkpoint with the best selection score, the mean ratio to the heuristic over
 both, is kept (the policy is scored as ``dqn`` decodes it by default, ``reorder=True``: its
-beams in a 2-opt/or-opt-optimal order; ``--reorder false`` scores the plain rollout). Nothing held out (test,
-generalization suite, patients) is looked at during training. The checkpoint records the range
-of every domain descriptor over the instances it trained on (:mod:`ckboo.rl.domain`), which
-the solvers check. The budget is work (``rounds`` of
+beams in the order ``best_order(multistart=True)`` finds; ``--reorder false`` scores the plain
+rollout). Nothing held out (test, generalization suite, patients) is looked at during training.
+The checkpoint records the range of every domain descriptor over the instances it trained on
+(:mod:`ckboo.rl.domain`), which the solvers check. The budget is work (``rounds`` of
 self-play after the ``pretrain_updates``), so the checkpoint does not depend on how fast or busy
 the machine is; ``minutes`` only caps the wall time. Outputs in ``--out``: best.pt,
 last.pt, train_log.csv, summary.json, training.png.
