@@ -294,9 +294,10 @@ def best_order(instance: Instance, sequence: Sequence[int], deadline: float | No
     (perf_counter seconds) with the best order so far.
 
     ``multistart`` descends from four more orders of the same beams (cheapest insertion in the
-    given order and in its reverse, farthest insertion, nearest neighbour from home; a feasible
-    one only) and keeps the best, the given order's on ties. Why: from the order a rollout
-    appended its beams in, the descent often stops in a poor order of a good set (validation:
+    order the first descent reached and in its reverse, farthest insertion, nearest neighbour
+    from home; a feasible one only) and keeps the best, the first descent's on ties. Why: from
+    the order a rollout appended its beams in, the descent often stops in a poor order of a
+    good set (validation:
     the network's beams descended from its own order are 5.0 % above the best known; the best of
     the five descents 4.4 %; the best of 100 random restarts 0.9 points below the first)."""
     st = TourState(instance, sequence)

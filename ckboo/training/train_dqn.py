@@ -144,7 +144,6 @@ class Round:
     def __init__(self, d: InstanceTensors, seq: np.ndarray, rewards: np.ndarray, n_step: int,
                  alpha: float, expert: np.ndarray | None = None):
         self.d = d
-        self.seq = seq
         B, N = seq.shape
         self.expert = seq if expert is None else expert  # a demonstration's label: the expert's path
         self.replay = PrioritizedReplay(B * N, {
@@ -256,6 +255,17 @@ def train(a: Args) -> dict:
             seqs = np.array([insertion_order(i, s) for i, s in zip(insts, seqs, strict=True)])
         r = torch.stack([env.step(torch.as_tensor(seqs[:, t])) for t in range(d.n_beams)], dim=1)
         return Round(d, env.sequence.numpy(), r.numpy(), a.n_step, a.alpha)
+
+    def play(d: InstanceTensors, tau: float, expert: np.ndarray | None = None) -> Round:
+        """The instances of ``d`` played side by side by the current policy (softmax over
+        Q / tau), one forward pass per step for all of them."""
+        env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
+        rewards = torch.zeros(d.batch, d.n_beams, dtype=torch.float64)
+        with torch.no_grad():
+            while not env.done:
+                t = env.t
+                rewards[:, t] = env.step(softmax_actions(net(env.state()), tau, g))
+        return Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha, expert=expert)
 
     # ---- demonstrations: expert trajectories on their own rounds (seeds apart from episodes) ----
     demo_rounds: list[Round] = []
@@ -370,31 +380,15 @@ def train(a: Args) -> dict:
         else:
             # ---- play a round of episodes side by side ----
             tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
-            insts = round_instances(rounds_played)
-            d = stack_instances(insts)
-            env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
-            rewards = torch.zeros(a.n_envs, d.n_beams, dtype=torch.float64)
-            with torch.no_grad():
-                while not env.done:
-                    t = env.t
-                    act = softmax_actions(net(env.state()), tau, g)
-                    rewards[:, t] = env.step(act)
+            own.append(play(stack_instances(round_instances(rounds_played)), tau))
             episodes += a.n_envs
             rounds_played += 1
             bar.update()
-            own.append(Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha))
             if len(own) > a.replay_rounds:
                 own.pop(0)
             if a.dagger and expert_rounds:  # ---- the policy's own states, the expert's labels ----
                 drnd = expert_rounds[(rounds_played - 1) % len(expert_rounds)]
-                env = BatchEnv(drnd.d, reward_scale=a.reward_scale, insert=cfg.insert)
-                rewards = torch.zeros(len(drnd.seq), drnd.d.n_beams, dtype=torch.float64)
-                with torch.no_grad():
-                    while not env.done:
-                        t = env.t
-                        rewards[:, t] = env.step(softmax_actions(net(env.state()), tau, g))
-                demo_rounds.append(Round(drnd.d, env.sequence.numpy(), rewards.numpy(), a.n_step,
-                                         a.alpha, expert=drnd.expert))
+                demo_rounds.append(play(drnd.d, tau, expert=drnd.expert))
             # ---- learn ----
             for _ in range(a.updates_per_round):
                 loss_val = learn(beta, use_own=True)
