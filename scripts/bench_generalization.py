@@ -28,7 +28,9 @@ validation among 1, 4, 8, 16, 32: the smallest whose mean gap to the best known 
 ``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
 one busy-loop process beside it: the network's greedy rollout at the solver's one thread and at
 torch's default, and the whole ``dqn`` solve a user calls (rollout, backtracking where needed and
-the reorder, at the solver's own thread setting). -> ``results/bench/dqn_threads.csv``.
+the reorder, at the solver's own thread setting). Five interleaved blocks per configuration and
+load (a drifting host then moves all alike), with the spread between blocks and the CPU steal
+share (``/proc/stat``, Linux) during them. -> ``results/bench/dqn_threads.csv``.
 
 Jobs go through the one runner with a job store under ``results/bench/generalization/jobs``
 (not in git), so a rerun computes only what changed. ``--sets a,b`` reruns the families and
@@ -47,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from tqdm import tqdm
 
 import solvers  # noqa: F401
 from ckboo.atomic import write_text_atomic
@@ -276,7 +279,30 @@ def augment_part(ckpt: str, workers: int, only: list[str] | None = None) -> pd.D
     return merge_groups(path, out, "set", "%.6g", keep_others=only is not None)
 
 
-def threads_part(ckpt: str) -> pd.DataFrame:
+THREAD_REPEATS = 5  # blocks per (load, configuration), interleaved
+
+
+def cpu_steal_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU jiffies of the whole machine since boot, from Linux's /proc/stat;
+    None elsewhere. Steal is time a virtual machine's CPUs were runnable but the hypervisor ran
+    something else: the part of a slow timing that no setting inside the machine explains."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return None
+    values = [int(v) for v in fields[1:]]
+    return values[7], sum(values[:8])
+
+
+def threads_part(ckpt: str, repeats: int = THREAD_REPEATS) -> pd.DataFrame:
+    """Each configuration (what x torch threads) x load is timed in ``repeats`` blocks of the
+    same 20 instances, the blocks interleaved (load A's configurations, then load B's, then A's
+    again, ...), so that a host whose speed drifts over minutes moves every configuration alike
+    instead of whichever ran first or last. A row: the median over all its timings, the 10th
+    and 90th percentiles, the lowest and highest block median (the drift between blocks) and
+    the CPU steal share during its blocks."""
     import torch
 
     from ckboo.instance import load_instance
@@ -289,7 +315,8 @@ def threads_part(ckpt: str) -> pd.DataFrame:
     insts = [load_instance(p) for p in instance_files(sets()["validation"])[:20]]
     default = torch.get_num_threads()
 
-    def median_time(run, threads: int) -> float:
+    def block(run, threads: int) -> tuple[list[float], tuple[int, int] | None]:
+        before = cpu_steal_jiffies()
         with torch_threads(threads):
             run(insts[0])  # warm-up
             ts = []
@@ -297,26 +324,47 @@ def threads_part(ckpt: str) -> pd.DataFrame:
                 t0 = time.perf_counter()
                 run(inst)
                 ts.append(time.perf_counter() - t0)
-        return float(np.median(ts))
+        after = cpu_steal_jiffies()
+        steal = None if before is None or after is None else (after[0] - before[0], after[1] - before[1])
+        return ts, steal
 
     counts = sorted({INFERENCE_THREADS, default})
     timed = [("greedy rollout", lambda inst: greedy_decode(net, [inst]), counts),
              # the solver sets its own thread count inside solve: the caller's setting is moot
              ("dqn solve", solver.solve, [INFERENCE_THREADS])]
+    configs = [(what, fn, threads) for what, fn, counts in timed for threads in counts]
+    loads = ("idle", "one busy-loop process")
+    times: dict[tuple, list[list[float]]] = {}
+    steal: dict[tuple, list[int]] = {}
+    for _ in tqdm(range(repeats), desc="thread blocks"):
+        for load in loads:
+            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
+            try:
+                time.sleep(0.5 if hog else 0.0)
+                for what, fn, threads in configs:
+                    ts, st = block(fn, threads)
+                    times.setdefault((load, what, threads), []).append(ts)
+                    if st is not None:
+                        acc = steal.setdefault((load, what, threads), [0, 0])
+                        acc[0], acc[1] = acc[0] + st[0], acc[1] + st[1]
+            finally:
+                if hog:
+                    hog.kill()
+                    hog.wait()
     rows = []
-    for load in ("idle", "one busy-loop process"):
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
-        try:
-            time.sleep(0.5 if hog else 0.0)
-            for what, fn, counts in timed:
-                for threads in counts:
-                    rows.append({"load": load, "what": what, "torch_threads": threads,
-                                 "median_s": median_time(fn, threads)})
-                    print(f"{what}, {load}, {threads} thread(s): median {rows[-1]['median_s']:.4f} s")
-        finally:
-            if hog:
-                hog.kill()
-                hog.wait()
+    for (load, what, threads), blocks in times.items():
+        flat = np.concatenate(blocks)
+        medians = [float(np.median(b)) for b in blocks]
+        st = steal.get((load, what, threads))
+        rows.append({"load": load, "what": what, "torch_threads": threads,
+                     "median_s": float(np.median(flat)), "p10_s": float(np.percentile(flat, 10)),
+                     "p90_s": float(np.percentile(flat, 90)), "timings": int(flat.size),
+                     "block_median_min_s": min(medians), "block_median_max_s": max(medians),
+                     "cpu_steal_pct": 100.0 * st[0] / st[1] if st and st[1] else float("nan")})
+        r = rows[-1]
+        print(f"{what}, {load}, {threads} thread(s): median {r['median_s']:.4f} s "
+              f"(blocks {r['block_median_min_s']:.4f}-{r['block_median_max_s']:.4f}, "
+              f"steal {r['cpu_steal_pct']:.1f} %)")
     t = pd.DataFrame(rows)
     write_text_atomic(BENCH / "dqn_threads.csv", t.to_csv(index=False, float_format="%.6g"))
     return t

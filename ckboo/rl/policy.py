@@ -1,5 +1,11 @@
 """Decoding with a trained Q-network: greedy (the paper), greedy with backtracking out of
-forbidden-edge dead ends, and sampled rollouts (dqn-search)."""
+forbidden-edge dead ends, and sampled rollouts (dqn-search).
+
+The decoders run under ``torch.inference_mode`` rather than ``no_grad``: the same kernels, so
+the same Q-values bit for bit (2,025 decoding states of validation, generalization and patient
+instances compared), without autograd's version counters and view tracking, which made a greedy
+rollout about 11 % slower (paired timings, 20 validation instances). Nothing a decoder creates
+leaves it as a tensor (they return node lists), so no inference tensor reaches training."""
 
 from __future__ import annotations
 
@@ -34,7 +40,7 @@ class DecodeTimeout(TimeoutError):
     """The wall limit passed during decoding (checked after every step)."""
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def rollout(net: QNetwork, insts: list[Instance], tau: float = 0.0,
             generator: torch.Generator | None = None, deadline: float | None = None
             ) -> list[list[int]]:
@@ -47,7 +53,7 @@ def decoding_env(net: QNetwork, data: InstanceTensors) -> BatchEnv:
     return BatchEnv(data, reward_scale=net.cfg.reward_scale, insert=net.cfg.insert)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def rollout_tensors(net: QNetwork, data: InstanceTensors, tau: float = 0.0,
                     generator: torch.Generator | None = None, deadline: float | None = None
                     ) -> list[list[int]]:
@@ -124,7 +130,7 @@ def greedy_decode(net: QNetwork, insts: list[Instance], batch: int = 128,
 BACKTRACK_EVALS_PER_BEAM = 20
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def backtracking_decode(net: QNetwork, inst: Instance, evals_per_beam: int = BACKTRACK_EVALS_PER_BEAM,
                         deadline: float | None = None) -> tuple[list[int] | None, int]:
     """Greedy, but a forbidden-edge dead end sends it back to the latest step that still has an
