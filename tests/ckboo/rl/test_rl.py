@@ -230,6 +230,30 @@ def test_attention_block_equals_its_modules_called_in_turn():
         assert torch.allclose(net._head(h, ctx, step), full, atol=1e-6)
 
 
+def test_inference_mode_decoding_gives_no_grads_q_values_and_leaves_training_working():
+    """The decoders run under inference_mode: the greedy path is the one a no_grad rollout
+    takes, with the same Q-values at every step, and a gradient step on the same instance
+    afterwards still works (no inference tensor leaks out of a decoder)."""
+    torch.manual_seed(0)
+    net = QNetwork(SMALL)
+    inst = random_instance(4, GeneratorConfig(n_beam_nodes=30, n_beams=6))
+    path = greedy_decode(net, [inst])[0]
+    envs = [BatchEnv(stack_instances([inst])) for _ in range(2)]
+    while not envs[0].done:
+        with torch.no_grad():
+            q0 = net(envs[0].state())
+        with torch.inference_mode():
+            q1 = net(envs[1].state())
+        assert torch.equal(q0, q1)
+        for env in envs:
+            env.step(q0.argmax(dim=1))
+    assert envs[0].paths()[0] == path
+    env = BatchEnv(stack_instances([inst]))
+    loss = net(env.state()).masked_fill(~env.action_mask(), 0.0).pow(2).sum()
+    loss.backward()
+    assert all(p.grad is not None for p in net.head.parameters())
+
+
 def test_sampled_decoding_is_seeded():
     net = QNetwork(SMALL)
     inst = random_instance(2, GeneratorConfig(n_beam_nodes=30, n_beams=6))
