@@ -16,7 +16,8 @@ heuristic. -> ``results/bench/k_sweep.csv``.
 
 ``budget``: dqn-search against heuristic-ls, both at a 0.2 s total wall-clock budget
 (``--budget-s``; a timing study, so the one place a wall clock decides), on validation and every
-family; dqn-search's rollout count k (1, 2, 4 or 8) is chosen on validation.
+family, serially, the two taking turns going first; dqn-search's rollout count k (1, 2, 4 or 8) is
+chosen on validation.
 -> ``results/bench/budget_0.2s.csv`` (``budget_<S>s.csv``).
 
 ``augment``: greedy dqn over k views of each instance (``dqn`` with ``augment=k``, POMO's
@@ -97,8 +98,17 @@ def specs(ckpt: str, stop: Stop | None = None, methods=METHODS) -> list[SolverSp
                        stops=(stop,) if stop else ()) for m in methods]
 
 
-def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc: str) -> pd.DataFrame:
-    jobs = make_jobs(items, sp, [0], wall_cap_s=600.0)
+def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc: str,
+          alternate: bool = False) -> pd.DataFrame:
+    """``alternate``: the solvers take turns going first, instance by instance. For a wall-clock
+    comparison run serially: the first solve of an instance pays for its derived matrices
+    (cached on the instance) and meets colder caches, and always the same solver paying it
+    would bias the comparison."""
+    if alternate:
+        jobs = [j for k, it in enumerate(items)
+                for j in make_jobs([it], sp if k % 2 == 0 else sp[::-1], [0], wall_cap_s=600.0)]
+    else:
+        jobs = make_jobs(items, sp, [0], wall_cap_s=600.0)
     res = run(jobs, make_executor(workers), store=JobStore(BENCH / "generalization"), desc=desc)
     rows = []
     for job, out in res.pairs():
@@ -216,7 +226,7 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
         files = instance_files(where)
         sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k_best}, stops=(stop,)),
               SolverSpec("heuristic-ls", stops=(stop,))]
-        df = solve(load_all(files), sp, 1, f"{tag}: {name}")
+        df = solve(load_all(files), sp, 1, f"{tag}: {name}", alternate=True)
         piv = df.pivot(index="instance", columns="method", values="objective")
         rows.append({"set": name, "k": k_best, "dqn-search": piv["dqn-search"].mean(),
                      "heuristic-ls": piv["heuristic-ls"].mean(),
