@@ -128,19 +128,31 @@ def context_features(inst: Instance, sc: Scales | None = None) -> np.ndarray:
     ], dtype=np.float32)
 
 
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``x``, ties sharing the mean of their ranks: scipy.stats.rankdata's default
+    (the same values, tested), without importing scipy.stats, which takes 0.8-3 s in every worker
+    process that builds a DQN solver."""
+    x = np.asarray(x)
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    first = np.r_[True, xs[1:] != xs[:-1]]  # where each run of equal values starts
+    bounds = np.r_[np.flatnonzero(first), x.size]
+    ranks = np.empty(x.size)
+    ranks[order] = (0.5 * (bounds[:-1] + 1 + bounds[1:]))[np.cumsum(first) - 1]
+    return ranks
+
+
 def static_features(inst: Instance, sc: Scales | None = None) -> np.ndarray:
     """(n, N_STATIC) network inputs. Every dose feature is relative to the instance's own median
     (log ratio, clipped) or a rank, so no dose value reaches the network on its raw scale; the
     scales themselves enter, bounded, through :func:`context_features`."""
-    from scipy.stats import rankdata
-
     sc = sc or instance_scales(inst)
     b = inst.beam_nodes
     xyz = np.clip((inst.coords - inst.isocenter) / inst.scale, -10.0, 10.0)
     score = np.zeros(inst.n_nodes)
     score[b] = _log_ratio(inst.beam_score[b], sc.dose, 5.0) / 2.5
     rank = np.zeros(inst.n_nodes)
-    rank[b] = (rankdata(inst.beam_score[b]) - 0.5) / b.size
+    rank[b] = (average_ranks(inst.beam_score[b]) - 0.5) / b.size
     tgt_all = inst.dose[inst.target]
     tgt = np.zeros(inst.n_nodes)
     tgt[b] = _log_ratio(tgt_all[b], float(np.median(tgt_all[b])), 3.0)

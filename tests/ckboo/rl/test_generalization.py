@@ -12,7 +12,14 @@ from ckboo.instance import Instance, load_instance
 from ckboo.objective import evaluate
 from ckboo.paths import INSTANCES_DIR
 from ckboo.rl.domain import DomainRecorder, descriptor, outside
-from ckboo.rl.env import FEATURE_HIGH, FEATURE_LOW, BatchEnv, stack_instances, static_features
+from ckboo.rl.env import (
+    FEATURE_HIGH,
+    FEATURE_LOW,
+    BatchEnv,
+    average_ranks,
+    stack_instances,
+    static_features,
+)
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import augmented, augmented_decode, greedy_decode, symmetry_maps
 
@@ -113,6 +120,17 @@ def test_inputs_stay_bounded_at_any_dose_scale(c):
         assert not np.allclose(f[:, 6], base[:, 6])  # the scale itself is visible, bounded
     q = QNetwork(ModelConfig(dim=16, heads=2, layers=1, ffn=32))(BatchEnv(stack_instances([scaled])).state())
     assert torch.isfinite(q[torch.isfinite(q)]).all()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_average_ranks_equal_scipys_rankdata_with_and_without_ties(seed):
+    from scipy.stats import rankdata
+
+    rng = np.random.default_rng(seed)
+    for x in (rng.random(97), rng.integers(0, 6, 40).astype(float), np.array([3.0]),
+              np.array([2.0, 2.0, 2.0]), rng.standard_normal(300).round(1)):
+        assert np.array_equal(average_ranks(x), rankdata(x))
+    assert not np.array_equal(average_ranks(np.array([1.0, 1.0])), [1.0, 2.0])  # ties share
 
 
 def test_split_head_equals_the_concatenated_head():
