@@ -1,7 +1,7 @@
 """Generalization benchmark of the learned solvers (issue 12's targets; figures in the note).
 
     python scripts/bench_generalization.py [--workers 1] [--checkpoint solvers/checkpoints/dqn.pt]
-        [--parts families,ksweep,budget,augment,threads]
+        [--parts families,ksweep,budget,kicks,augment,threads]
 
 ``families``: every method at its default work budget on each held-out family of
 ``instances/generalization/`` (50 instances each), on validation, test and each patient; per set
@@ -19,6 +19,12 @@ heuristic. -> ``results/bench/k_sweep.csv``.
 family, serially, the two taking turns going first; dqn-search's rollout count k (1, 2, 4 or 8) is
 chosen on validation.
 -> ``results/bench/budget_0.2s.csv`` (``budget_<S>s.csv``).
+
+``kicks``: the same comparison at equal search work instead of equal wall time: dqn-search
+(its default k = 1, the greedy start alone, and k = 8 rollouts) against heuristic-ls, each
+polishing its start with 0 (the first descent only), 10, 30 and 100 ILS kicks (``max_iterations``,
+a work budget: the same answers on any machine). The rollouts are not kicks: the time columns
+say what the learned start costs. Nothing is chosen here. -> ``results/bench/budget_kicks.csv``.
 
 ``augment``: greedy dqn over k views of each instance (``dqn`` with ``augment=k``, POMO's
 instance augmentation) against the plain rollout and the heuristic. k is chosen on
@@ -76,6 +82,7 @@ ROLLOUT = "dqn (rollout)"
 K_VALUES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02)
 AUGMENT_K = (1, 4, 8, 16, 32)
 AUGMENT_TARGET_GAP = 0.05
+KICKS = (0, 10, 30, 100)
 BENCH = RESULTS_DIR / "bench"
 
 
@@ -239,6 +246,40 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
     return b
 
 
+def kicks_part(ckpt: str, workers: int, kicks=KICKS) -> pd.DataFrame:
+    """dqn-search against heuristic-ls at equal polish work (ILS kicks), on validation and every
+    family: where, in search work, the learned start stops paying."""
+    rows = []
+    for name, where in sets().items():
+        if name.startswith("patient") or name == "test":
+            continue
+        items = load_all(instance_files(where))
+        for n_kicks in kicks:
+            stop = Stop(max_iterations=n_kicks)
+            sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt}, stops=(stop,)),
+                  SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": 8}, stops=(stop,),
+                             label="dqn-search k=8"),
+                  SolverSpec("heuristic-ls", stops=(stop,))]
+            df = solve(items, sp, workers, f"kicks {n_kicks}: {name}")
+            obj = df.pivot(index="instance", columns="method", values="objective")
+            sec = df.pivot(index="instance", columns="method", values="time_s").median()
+            hls = obj["heuristic-ls"]
+            row = {"set": name, "kicks": n_kicks, "n": len(obj), "heuristic-ls": hls.mean()}
+            for m, tag in (("dqn-search", "dqn_search"), ("dqn-search k=8", "dqn_search_k8")):
+                row[m] = obj[m].mean()
+                row[f"{tag}_wins"] = int((obj[m] < hls - 1e-9).sum())
+                row[f"{tag}_below"] = bool(obj[m].mean() < hls.mean())
+                row[f"{tag}_median_time_s"] = sec[m]
+            row["heuristic_ls_median_time_s"] = sec["heuristic-ls"]
+            rows.append(row)
+            print(f"kicks {n_kicks:>3} {name:<16} heuristic-ls {row['heuristic-ls']:.4f}  dqn-search "
+                  f"{row['dqn-search']:.4f} (wins {row['dqn_search_wins']}/{len(obj)})  k=8 "
+                  f"{row['dqn-search k=8']:.4f} (wins {row['dqn_search_k8_wins']}/{len(obj)})")
+    out = pd.DataFrame(rows)
+    write_text_atomic(BENCH / "budget_kicks.csv", out.to_csv(index=False, float_format="%.6g"))
+    return out
+
+
 def augment_part(ckpt: str, workers: int, only: list[str] | None = None) -> pd.DataFrame:
     """k chosen on validation, then measured once on every held-out set."""
     def run_set(name: str, ks) -> pd.DataFrame:
@@ -384,7 +425,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--parts", default="families,ksweep,budget,augment,threads")
+    p.add_argument("--parts", default="families,ksweep,budget,kicks,augment,threads")
     p.add_argument("--budget-s", type=float, default=0.2,
                    help="budget part: the total wall-clock budget of both solvers (seconds)")
     p.add_argument("--methods", default=",".join(METHODS),
@@ -398,7 +439,7 @@ def main() -> None:
     except ValueError as exc:
         p.error(str(exc))
     parts = [x.strip() for x in a.parts.split(",") if x.strip()]
-    unknown = set(parts) - {"families", "ksweep", "budget", "augment", "threads"}
+    unknown = set(parts) - {"families", "ksweep", "budget", "kicks", "augment", "threads"}
     if unknown:
         raise SystemExit(f"bench_generalization: unknown part(s) {sorted(unknown)}")
     try:
@@ -413,6 +454,8 @@ def main() -> None:
         ksweep_part(a.checkpoint, a.workers)
     if "budget" in parts:
         budget_part(a.checkpoint, a.budget_s)
+    if "kicks" in parts:
+        kicks_part(a.checkpoint, a.workers)
     if "augment" in parts:
         augment_part(a.checkpoint, a.workers, only)
 

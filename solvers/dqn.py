@@ -195,16 +195,24 @@ class DqnGreedy(_CheckpointSolver):
 class DqnSearch(_CheckpointSolver):
     """Best of ``k`` rollouts (the greedy one and k - 1 Boltzmann samples in one batch),
     then the ILS polish on the best, until the stop says so. Default budget: 100 kicks without
-    improvement or 2,000 in all (work, so the result depends on the seed, not the machine).
-    k = 8 and stall 100 measured best on the validation set among (16, 50), (16, 100),
-    (32, 50), (8, 100): mean gap to the best known 0.10 %. A wall limit counts the rollouts."""
+    improvement or 2,000 in all (work, so the result depends on the seed, not the machine),
+    heuristic-ls's. A wall limit counts the rollouts.
+
+    k = 1 (the greedy rollout alone) by default, measured on validation with the shipped
+    checkpoint at the default budget (``runs/tau_val.py``): k = 8 at the former tau = 0.01 gave
+    the same 10.7536 in 0.79 s instead of 0.51 s (median), since no sample ever beat the greedy
+    rollout (0 of 100; the samples were 35 % above it); k = 8 at tau = 0.001, whose samples do
+    beat it (87 of 100, 0.7 % above it on average), 10.7562; at tau = 0.003, 10.7575. The polish
+    ends on the same plateau from any of these starts. tau = 0.001 is the default for k > 1: the
+    temperature whose samples are near the greedy rollout and differ from it. (k = 8 had been
+    chosen with an earlier checkpoint, whose Q-values were on another scale.)"""
 
     name = "dqn-search"
     role = "learned"
     color = "tab:cyan"
     default_stop = SEARCH_STOP
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 8, tau: float = 0.01
+    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 1, tau: float = 0.001
                  ) -> None:
         self.k = checked_int(self.name, "k", k, 1, 4096)
         self.tau = checked_float(self.name, "tau", tau, 0.0, 1e6, open_low=True)
