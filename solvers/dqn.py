@@ -200,8 +200,9 @@ class DqnSearch(_CheckpointSolver):
 
     k = 1 (the greedy rollout alone) by default, measured on validation with the shipped
     checkpoint at the default budget (``runs/tau_val.py``): k = 8 at the former tau = 0.01 gave
-    the same 10.7536 in 0.79 s instead of 0.51 s (median), since no sample ever beat the greedy
-    rollout (0 of 100; the samples were 35 % above it); k = 8 at tau = 0.001, whose samples do
+    the same 10.7536, since no sample ever beat the greedy rollout (0 of 100; the samples were
+    35 % above it), and took longer (paired on 30 of the instances, idle, one process: median
+    0.64 s against 0.47 s, the same objective on all 30); k = 8 at tau = 0.001, whose samples do
     beat it (87 of 100, 0.7 % above it on average), 10.7562; at tau = 0.003, 10.7575. The polish
     ends on the same plateau from any of these starts. tau = 0.001 is the default for k > 1: the
     temperature whose samples are near the greedy rollout and differ from it. (k = 8 had been
