@@ -4,8 +4,9 @@
 
 Cells M in {50, 100, 200, 400, 1000} x N in {10, 25, 50} (N < M), random sphere instances
 (fixed seeds). Solvers at their default work budgets (ils: stall 300; dqn greedy; dqn-search:
-8 rollouts + stall 100; heuristic) and cpsat with a 60 s wall limit (its time to CP-SAT's first
-own incumbent and its proven gap at 60 s). Each job runs in a fresh worker process, so its peak
+the greedy rollout + stall 100, 8 rollouts in the committed scaling.csv; heuristic) and
+cpsat with a 60 s wall limit (its time to CP-SAT's first own incumbent and its proven gap at
+60 s). Each job runs in a fresh worker process, so its peak
 resident memory is its own (it includes ~0.4 GB of imports: torch, OR-Tools). A cell a solver
 cannot run is a row with its error, not a crash. Writes results/bench/scaling.csv and
 results/bench/scaling.png (log-log, with the fitted exponent of time ~ M^k per solver at
