@@ -95,6 +95,12 @@ def sets() -> dict[str, Path]:
     return out
 
 
+def search_sets() -> dict[str, Path]:
+    """The sets the budget and kicks parts compare the searches on: validation (where k is
+    chosen) and the held-out families."""
+    return {n: w for n, w in sets().items() if not (n.startswith("patient") or n == "test")}
+
+
 def best_known_file(files: list[Path]) -> dict[str, float]:
     """The set's best_known.csv, the rows that are current for its files only."""
     return current_best_known(files[0].parent / "best_known.csv")
@@ -227,9 +233,7 @@ def budget_part(ckpt: str, seconds: float = 0.2, ks=(1, 2, 4, 8)) -> pd.DataFram
         print(f"{tag} validation dqn-search k = {k}: {by_k[k]:.4f}")
     k_best = min(by_k, key=by_k.get)
     rows = []
-    for name, where in sets().items():
-        if name.startswith("patient") or name == "test":
-            continue
+    for name, where in search_sets().items():
         files = instance_files(where)
         sp = [SolverSpec("dqn-search", params={"checkpoint": ckpt, "k": k_best}, stops=(stop,)),
               SolverSpec("heuristic-ls", stops=(stop,))]
@@ -250,9 +254,7 @@ def kicks_part(ckpt: str, workers: int, kicks=KICKS) -> pd.DataFrame:
     """dqn-search against heuristic-ls at equal polish work (ILS kicks), on validation and every
     family: where, in search work, the learned start stops paying."""
     rows = []
-    for name, where in sets().items():
-        if name.startswith("patient") or name == "test":
-            continue
+    for name, where in search_sets().items():
         items = load_all(instance_files(where))
         for n_kicks in kicks:
             stop = Stop(max_iterations=n_kicks)
