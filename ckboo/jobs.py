@@ -3,8 +3,8 @@
 A :class:`Job` carries its :class:`Instance` itself (not a path), so a worker on another
 machine needs no shared file system. Its :attr:`Job.key` names the result in the job store: a
 hash of the instance's content, the solver, its resolved parameters and fingerprint (e.g. the
-checkpoint's hash), the stop, the seed and the code version (a hash of the sources that solver
-depends on: :func:`solver_code`).
+checkpoint's hash), the stop, the seed and the code version (a hash of the code that solver
+runs, wherever it lives: :func:`solver_code_version`).
 Change any of them and the job is computed again; change none and it is read back.
 
 :func:`execute` is what a worker runs, in this process, a local worker process or a Dask
@@ -14,6 +14,7 @@ worker alike; it returns a :class:`JobOutcome` and never raises for a solver's f
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import time
@@ -23,98 +24,24 @@ from functools import cache, cached_property
 from pathlib import Path
 from typing import Any
 
+import solvers  # noqa: F401  (registers every solver, also in a fresh worker process)
+from ckboo.code_version import code_version, package_dirs
 from ckboo.instance import Instance
+from ckboo.registry import make_solver, resolved_parameters, solver_class
 from ckboo.solution import Solution, make_solution
 from ckboo.stop import Stop
 from ckboo.threads import set_job_threads
 
-REPO = Path(__file__).resolve().parent.parent
-# The code every job's result depends on. Beyond it, a job depends on its solver's module and on
-# what that imports from this repository, transitively (``solver_code``): editing the exact
-# solver re-keys its jobs, not the DQN's. Editing the report or the runner re-keys nothing.
-CORE_CODE = ("ckboo/instance.py", "ckboo/objective.py", "ckboo/solution.py", "ckboo/stop.py",
-             "ckboo/registry.py", "ckboo/threads.py", "ckboo/jobs.py", "ckboo/feasibility.py")
-LOCAL_PACKAGES = ("ckboo", "solvers")
-
-
-def _module_file(name: str) -> Path | None:
-    """The source file of a module of this repository (a package's ``__init__.py``), or None."""
-    if name.split(".")[0] not in LOCAL_PACKAGES:
-        return None
-    base = REPO.joinpath(*name.split("."))
-    for f in (base.with_suffix(".py"), base / "__init__.py"):
-        if f.is_file():
-            return f
-    return None
-
-
-def _imports(f: Path) -> set[Path]:
-    """The repository files that ``f``'s import statements name, anywhere in it (also those
-    inside functions): a module, or a package and the submodules imported from it."""
-    import ast
-
-    # the package relative imports start from: a module's parent; for __init__, its own package
-    package = ".".join(f.relative_to(REPO).with_suffix("").parts).rpartition(".")[0]
-    found: set[Path] = set()
-    for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"), str(f))):
-        names: list[str] = []
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parent = package.split(".")[: len(package.split(".")) - (node.level - 1)]
-                base = ".".join([*parent, *([base] if base else [])])
-            names = [base, *(f"{base}.{a.name}" for a in node.names)]
-        for name in names:
-            target = _module_file(name)
-            if target is not None:
-                found.add(target)
-    return found
-
 
 @cache
-def solver_code(module: str) -> tuple[str, ...]:
-    """The files a solver's module depends on: the core, the module, what it imports from the
-    repository (transitively), and the packages' ``__init__`` files on the way (read, not
-    followed: ``solvers/__init__`` imports every solver). Sorted repository paths."""
-    start = _module_file(module)
-    files = {REPO / c for c in CORE_CODE}
-    todo = [start] if start is not None else []
-    seen: set[Path] = set()
-    while todo:
-        f = todo.pop()
-        if f in seen:
-            continue
-        seen.add(f)
-        todo += sorted(_imports(f) - seen)
-    for f in list(seen):
-        for parent in f.relative_to(REPO).parents:
-            init = REPO / parent / "__init__.py"
-            if parent.parts and init.is_file():
-                files.add(init)
-    return tuple(sorted(str(f.relative_to(REPO)) for f in files | seen))
-
-
-@cache
-def code_version(solver: str) -> str:
-    """sha256 over the sources a solver's results depend on (:func:`solver_code`: sorted paths
-    and contents), so results of edited code are never mistaken for the current code's. A
-    solver defined outside this repository (a plugin) adds its own file."""
-    import inspect
-
-    from ckboo.registry import solver_class
-
+def solver_code_version(solver: str) -> str:
+    """The code key of ``solver``'s jobs: what its module runs with, and what runs every job
+    (this module's closure: the instance, the evaluator, the stop, the registry). A solver
+    defined outside the project packages (a plugin) adds its own file."""
     cls = solver_class(solver)
-    paths = [REPO / p for p in solver_code(cls.__module__)]
     own = Path(inspect.getfile(cls)).resolve()
-    if own not in paths:
-        paths.append(own)
-    h = hashlib.sha256()
-    for f in paths:
-        h.update(str(f.relative_to(REPO) if REPO in f.parents else f.name).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
+    in_project = any(d in own.parents for d in package_dirs().values())
+    return code_version(cls.__module__, __name__, extra_files=() if in_project else (own,))
 
 
 @dataclass(frozen=True)
@@ -133,13 +60,11 @@ class Job:
         return self.label or self.solver
 
     def key_fields(self) -> dict[str, Any]:
-        from ckboo.registry import resolved_parameters
-
         return {"instance": self.instance.content_hash, "solver": self.solver,
                 "params": {k: _jsonable(v) for k, v in resolved_parameters(self.solver,
                                                                           dict(self.params)).items()},
                 "fingerprint": dict(self.fingerprint), "stop": self.stop.as_dict(),
-                "seed": self.seed, "code": code_version(self.solver)}
+                "seed": self.seed, "code": solver_code_version(self.solver)}
 
     @cached_property
     def key(self) -> str:
@@ -179,9 +104,6 @@ class JobOutcome:
 def execute(job: Job, threads: int | None = None) -> JobOutcome:
     """Run one job (the worker side). Constructing the solver (loading a checkpoint) is not
     timed; the solve is."""
-    import solvers  # noqa: F401  (registers every solver in a fresh worker process)
-    from ckboo.registry import make_solver, solver_class
-
     set_job_threads(threads)
     try:
         optimizes = solver_class(job.solver).optimizes

@@ -64,6 +64,7 @@ import scipy.sparse as sp
 
 from ckboo.atomic import write_text_atomic
 from ckboo.bounds import Bound, _enumerated, _floor, instance_bound
+from ckboo.code_version import cached_code_version
 from ckboo.instance import Instance
 from ckboo.paths import REPO_ROOT
 
@@ -481,8 +482,7 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
 
 def _cache_key(inst: Instance) -> str:
     h = hashlib.sha256(inst.content_hash.encode())
-    for module in ("bounds.py", "lp_bounds.py"):
-        h.update((Path(__file__).parent / module).read_bytes())
+    h.update(cached_code_version(__name__).encode())  # the bounds' code, wherever it lives
     h.update(version("highspy").encode())
     return h.hexdigest()
 

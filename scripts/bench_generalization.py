@@ -425,7 +425,7 @@ def threads_part(ckpt: str, repeats: int = THREAD_REPEATS) -> pd.DataFrame:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    p.add_argument("--checkpoint", default=None, help=f"default: the shipped {DEFAULT_CHECKPOINT.name}")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--parts", default="families,ksweep,budget,kicks,augment,threads")
     p.add_argument("--budget-s", type=float, default=0.2,

@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import time
 from functools import lru_cache
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,14 @@ from solvers.heuristic import NearestNHeuristic
 from solvers.heuristic_ls import SEARCH_STOP
 from solvers.ils import best_order, polish
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dqn.pt"
+# the shipped checkpoint, package data (a regular install unpacks it: a real file to load)
+DEFAULT_CHECKPOINT = Path(str(resources.files(__package__) / "checkpoints" / "dqn.pt"))
+
+
+def _checkpoint_path(checkpoint: str | Path | None) -> str:
+    """None is the shipped checkpoint: a job's key then holds no file path of this machine,
+    only the checkpoint's content hash (the fingerprint)."""
+    return str(DEFAULT_CHECKPOINT if checkpoint is None else checkpoint)
 
 
 @lru_cache(maxsize=4)
@@ -140,9 +148,9 @@ class DqnGreedy(_CheckpointSolver):
     headline = True
     training_dir = DEFAULT_CHECKPOINT.parent  # the shipped checkpoint's log (report Figure 4)
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, augment: int = 1,
+    def __init__(self, checkpoint: str | Path | None = None, augment: int = 1,
                  reorder: bool = True) -> None:
-        self.checkpoint = str(checkpoint)
+        self.checkpoint = _checkpoint_path(checkpoint)
         self.augment = checked_int(self.name, "augment", augment, 1, 1024)
         if not isinstance(reorder, bool):
             raise SolverParameterError(f"solver {self.name!r}: reorder must be true or false, "
@@ -213,11 +221,11 @@ class DqnSearch(_CheckpointSolver):
     color = "tab:cyan"
     default_stop = SEARCH_STOP
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_CHECKPOINT, k: int = 1, tau: float = 0.001
+    def __init__(self, checkpoint: str | Path | None = None, k: int = 1, tau: float = 0.001
                  ) -> None:
         self.k = checked_int(self.name, "k", k, 1, 4096)
         self.tau = checked_float(self.name, "tau", tau, 0.0, 1e6, open_low=True)
-        self.checkpoint = str(checkpoint)
+        self.checkpoint = _checkpoint_path(checkpoint)
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:

@@ -261,21 +261,6 @@ def test_default_budgets_give_the_same_results_under_cpu_load(inst_dir, tmp_path
     pd.testing.assert_frame_equal(_table(tmp_path / "idle"), _table(tmp_path / "busy"))
 
 
-def test_code_version_follows_each_solvers_own_imports():
-    """Editing the exact solver (or its bounds) re-keys its jobs, not the heuristic's or the DQN's;
-    the code every solver shares re-keys them all."""
-    import solvers  # noqa: F401
-    from ckboo.jobs import code_version, solver_code
-
-    cpsat, heur, dqn = (solver_code(m) for m in ("solvers.cpsat", "solvers.heuristic", "solvers.dqn"))
-    assert {"solvers/cpsat.py", "ckboo/lp_bounds.py", "ckboo/bounds.py", "solvers/ils.py"} <= set(cpsat)
-    assert "solvers/cpsat.py" not in heur and "ckboo/lp_bounds.py" not in heur + dqn
-    assert {"ckboo/rl/model.py", "ckboo/rl/env.py", "solvers/ils.py"} <= set(dqn)
-    for shared in ("ckboo/objective.py", "ckboo/instance.py", "ckboo/jobs.py", "solvers/__init__.py"):
-        assert shared in cpsat and shared in heur and shared in dqn
-    assert len({code_version(n) for n in ("cpsat", "heuristic", "dqn")}) == 3
-
-
 def test_resume_removes_half_done_writes_and_keeps_the_jobs(tmp_path):
     from ckboo.jobstore import JobStore
 
