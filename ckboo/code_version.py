@@ -24,8 +24,10 @@ from functools import cache
 from pathlib import Path
 
 PROJECT_PACKAGES = ("ckboo", "solvers")
-# Modules the roots import whose code cannot change a result: this one (it computes the keys).
-NOT_RESULT_CODE = frozenset({__name__})
+# Modules the roots import whose code cannot change a result: this one (it computes the keys),
+# and the validation of instance files, whose whole effect on a job is the validated instance,
+# which every job key holds as its content hash.
+NOT_RESULT_CODE = frozenset({__name__, "ckboo.validation"})
 
 
 def package_dirs(packages: Iterable[str] = PROJECT_PACKAGES) -> dict[str, Path]:

@@ -19,10 +19,11 @@ import pytest
 from ckboo.cli import main
 from ckboo.feasibility import infeasibility_reason
 from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.instance import MAX_NODES, Instance, InstanceError, load_instance, save_instance
+from ckboo.instance import Instance, InstanceError, load_instance, save_instance
 from ckboo.objective import evaluate
 from ckboo.paths import UnsafeOutputPath, output_file, safe_component
 from ckboo.registry import SolverParameterError, make_solver, solver_names
+from ckboo.validation import MAX_NODES
 from tests.conftest import brute_force_feasible, tiny_dict, write_json
 
 SOLVERS = [n for n in solver_names() if n != "clinical"]
