@@ -54,7 +54,7 @@ class Bound:
     detail: dict[str, Any] = field(default_factory=dict)
 
 
-def _floor(v: float, scale_of_terms: float) -> float:
+def floor_bound(v: float, scale_of_terms: float) -> float:
     """Round down to 1e-6 after a margin of 1e-12 x the terms' magnitude for float rounding."""
     margin = 1e-12 * max(1.0, scale_of_terms)
     return math.floor((v - margin) * DIGITS) / DIGITS
@@ -96,27 +96,27 @@ def _parts(inst: Instance) -> _Parts:
                   S=inst.spread[np.ix_(B, B)])
 
 
-def _enumerated(inst: Instance) -> Bound:
+def single_beam_bound(inst: Instance) -> Bound:
     """N = 1: the optimum itself (one beam, one or two legs to home)."""
     B, h = inst.beam_nodes, inst.home
     ok = inst.allowed[h, B]
     legs = inst.dist[h, B] * (2 if inst.return_home else 1)
     cost = np.where(ok, inst.beam_score[B] + legs, np.inf)
     v = float(cost.min())
-    return Bound(_floor(v, v), "enumeration") if math.isfinite(v) else Bound(math.inf, "infeasible")
+    return Bound(floor_bound(v, v), "enumeration") if math.isfinite(v) else Bound(math.inf, "infeasible")
 
 
 def combinatorial_bound(inst: Instance) -> Bound:
     if inst.infeasibility:
         return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
     if inst.n_beams == 1:
-        return _enumerated(inst)
+        return single_beam_bound(inst)
     p, N = _parts(inst), inst.n_beams
     S = np.where(np.eye(len(p.beams), dtype=bool), np.inf, p.S)
     spread_share = np.sort(S, axis=1)[:, :N - 1].sum(axis=1) / 2
     c = np.where(p.usable, p.f + p.legs + spread_share, np.inf)
     v = float(np.sort(c)[:N].sum() + p.offset)
-    return Bound(_floor(v, v), "combinatorial")
+    return Bound(floor_bound(v, v), "combinatorial")
 
 
 def _project(v: np.ndarray, upper: np.ndarray, total: float) -> np.ndarray:
@@ -195,7 +195,7 @@ def qcr_bound(inst: Instance, iterations: int = QCR_ITERATIONS, deadline: float 
     if inst.infeasibility:
         return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
     if inst.n_beams == 1:
-        return _enumerated(inst)
+        return single_beam_bound(inst)
     p, N = _parts(inst), inst.n_beams
     positive = p.S[p.S > 0]
     caps = sorted({float(np.quantile(positive, q)) for q in CAP_QUANTILES}) if positive.size else [0.0]
@@ -218,7 +218,7 @@ def qcr_bound(inst: Instance, iterations: int = QCR_ITERATIONS, deadline: float 
         if v > best[0]:
             best = (v, best[1], primal, magnitude)
     v, cap, primal, magnitude = best
-    return Bound(_floor(v + p.offset, magnitude), "qcr",
+    return Bound(floor_bound(v + p.offset, magnitude), "qcr",
                  {"cap": cap, "primal": primal + p.offset, "iterations": iterations})
 
 

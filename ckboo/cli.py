@@ -26,7 +26,6 @@ from ckboo import harness
 from ckboo.atomic import write_text_atomic
 from ckboo.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S, make_executor
 from ckboo.jobstore import JobStore, OutputDirError, RunLock, prepare_out_dir
-from ckboo.paths import RESULTS_DIR
 from ckboo.registry import solver_names, solvers_with_role
 from ckboo.report import report
 from ckboo.stop import Stop
@@ -58,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"the paper's budget: the exact solver runs {PAPER_EXACT_TIME_LIMIT:g} s per "
                         "patient (its Gurobi limit); about 3 h for the three patients")
     p.add_argument("--seed", type=int, default=0, help="random seed, 0 <= seed < 2^31 (default 0)")
-    p.add_argument("--out", default=str(RESULTS_DIR), metavar="DIR",
-                   help=f"output directory (default {RESULTS_DIR})")
+    p.add_argument("--out", default="results", metavar="DIR",
+                   help="output directory (default: results/ in the current folder)")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="run jobs in N local processes (default 1: in this process)")
     p.add_argument("--threads", type=int, default=None, metavar="T",

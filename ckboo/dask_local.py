@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from ckboo.paths import REPO_ROOT
+from ckboo.paths import package_data
 
 
 def _dask_command() -> str:
@@ -39,8 +39,10 @@ def local_dask_cluster(n_workers: int = 2, threads_per_worker: int = 1,
     from distributed import Client
 
     dask = _dask_command()
+    # the workers import this very copy of the packages (a checkout that was never installed too)
+    root = package_data("ckboo").parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))}
+        filter(None, [str(root), os.environ.get("PYTHONPATH", "")]))}
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory() as tmp:
         sched_file = Path(tmp) / "scheduler.json"
@@ -59,7 +61,7 @@ def local_dask_cluster(n_workers: int = 2, threads_per_worker: int = 1,
                 procs.append(subprocess.Popen(
                     [dask, "worker", address, "--nthreads", str(threads_per_worker),
                      "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1"],
-                    cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                    cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             with Client(address, timeout=start_timeout_s) as c:
                 c.wait_for_workers(n_workers, timeout=start_timeout_s)
             yield address

@@ -36,7 +36,7 @@ from pydicom.sequence import Sequence
 from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian, generate_uid
 
 from ckboo.atomic import write_atomic
-from ckboo.paths import REPO_ROOT, safe_component
+from ckboo.paths import safe_component
 from ckboo.planning.fmo import N_FRACTIONS, FluenceOptimizer, Plan
 from ckboo.planning.patients import PATIENTS, PatientData, load_patient
 
@@ -352,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("patient", choices=sorted(PATIENTS))
     ap.add_argument("--method", required=True, help="a method of RESULTS/table1.csv, e.g. ils")
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--results", type=Path, default=REPO_ROOT / "results")
+    ap.add_argument("--results", type=Path, default=Path("results"))
     a = ap.parse_args(argv)
     seq = sequence_from_results(a.results, a.patient, a.method)
     patient = load_patient(a.patient)

@@ -13,7 +13,7 @@ import pandas as pd
 
 from ckboo.instance import Instance, load_instance
 from ckboo.objective import SequenceError, evaluate
-from ckboo.paths import REPO_ROOT
+from ckboo.paths import DATA_ROOT
 
 
 def instance_files(path: Path) -> list[Path]:
@@ -37,9 +37,10 @@ def fingerprint(path: Path) -> str:
 
 
 def relative(path: Path) -> str:
-    """The path as written into a table: relative to the repository, with forward slashes."""
+    """The path as written into a table: relative to the folder holding ``instances/`` (the
+    repository, or site-packages), with forward slashes."""
     try:
-        return path.resolve().relative_to(REPO_ROOT.resolve()).as_posix()
+        return path.resolve().relative_to(DATA_ROOT.resolve()).as_posix()
     except ValueError:
         return path.as_posix()
 

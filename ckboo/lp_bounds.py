@@ -63,13 +63,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from ckboo.atomic import write_text_atomic
-from ckboo.bounds import Bound, _enumerated, _floor, instance_bound
+from ckboo.bounds import Bound, floor_bound, instance_bound, single_beam_bound
+from ckboo.cache import user_cache_dir
 from ckboo.code_version import cached_code_version
 from ckboo.instance import Instance
-from ckboo.paths import REPO_ROOT
 
 MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
-CACHE_DIR = REPO_ROOT / ".cache" / "bounds"  # not in git: a bound is recomputed from the instance
+CACHE_DIR = user_cache_dir("bounds")  # a bound is recomputed from the instance on a miss
 
 
 @dataclass(frozen=True)
@@ -306,7 +306,7 @@ def _without_a_model(inst: Instance, method: str) -> Bound | None:
     if inst.infeasibility:
         return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
     if inst.n_beams == 1:
-        return _enumerated(inst)
+        return single_beam_bound(inst)
     n = len(inst.beam_nodes)
     if n > MAX_BEAMS:
         return Bound(-math.inf, method, {"skipped": f"{n} beams > {MAX_BEAMS}"})
@@ -453,7 +453,7 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
     detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
     if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
         detail["profile"] = profile
-    value = _floor(best, magnitude)
+    value = floor_bound(best, magnitude)
     bound = Bound(value, "pair-lp" if not rounds else "pair-lp+triangles", detail)
     return bound, Certificate(value, reduced, _layout(inst))
 
@@ -578,7 +578,7 @@ def sdp_certificate(inst: Instance, max_iter: int = 200, time_limit_s: float | N
     red = c + G.T @ z
     value = -float(b @ z) + float(np.minimum(red, 0.0).sum())
     magnitude = float(np.abs(z).sum() + np.abs(c).sum())
-    bound = Bound(_floor(value, magnitude), "pair-sdp",
+    bound = Bound(floor_bound(value, magnitude), "pair-sdp",
                   {"status": str(sol.status), "solver_objective": float(sol.obj_val),
                    "iterations": int(sol.iterations)})
     return bound, Certificate(bound.value, red, _layout(inst))

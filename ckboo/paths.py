@@ -1,15 +1,36 @@
-"""Where the repository keeps its data: instance files, phantom patients, results."""
+"""Where the suite's shipped data lies and how output files are named.
 
+The instance sets, the phantom patients and the generator's pool ship inside the package
+``instances`` (package data): in a checkout it is the top-level ``instances/`` folder, in an
+installed wheel the same folder under site-packages, so every path below works from any folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from importlib import resources
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-INSTANCES_DIR = REPO_ROOT / "instances"
+
+def package_data(package: str, *parts: str) -> Path:
+    """A folder or file shipped inside ``package``. A wheel installs its data unpacked, so this
+    is a real file-system path (read-only, maybe: caches and outputs go elsewhere)."""
+    return Path(str(resources.files(package).joinpath(*parts)))
+
+
+INSTANCES_DIR = package_data("instances")
 PATIENTS_DIR = INSTANCES_DIR / "patients"
 # The generator's dose pool: the patient instance files the fixed instance sets were drawn from.
-# It is the patients of engine pb-1 until the sets are regenerated from the current patients
-# (issue 15's last step), so that the committed sets keep regenerating bit for bit meanwhile.
 POOL_DIR = INSTANCES_DIR / "pool"
-RESULTS_DIR = REPO_ROOT / "results"
+# What the tables' instance paths ("instances/validation/val-000.json") are relative to.
+DATA_ROOT = INSTANCES_DIR.parent
+
+
+def checkout_root() -> Path | None:
+    """The git checkout the code runs from (the folder above the ``ckboo`` package), or None
+    for an installed package."""
+    root = package_data("ckboo").parent
+    return root if (root / ".git").exists() else None
 
 
 class UnsafeOutputPath(ValueError):
@@ -25,8 +46,6 @@ def safe_component(name: str) -> str:
     ``-_.+`` become ``_``, leading dots are dropped (no ``..``, no hidden files), and a short
     hash of the original is appended whenever anything changed, so that two names that
     sanitize alike still get two files."""
-    import hashlib
-
     cleaned = "".join(ch if ch in _SAFE else "_" for ch in name).lstrip(".")
     if cleaned == name and 0 < len(name) <= MAX_COMPONENT_CHARS:
         return name

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ckboo.instance import Instance
+from ckboo.instance import FORMAT, Instance
 from ckboo.objective import evaluate
 from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
 from ckboo.solution import Solution, make_solution
@@ -33,7 +33,7 @@ from ckboo.stop import NO_LIMIT, Stop
 from ckboo.threads import torch_threads
 from solvers.heuristic import NearestNHeuristic
 from solvers.heuristic_ls import SEARCH_STOP
-from solvers.ils import best_order, polish
+from solvers.local_search import best_order, polish
 
 # the shipped checkpoint, package data (a regular install unpacks it: a real file to load)
 DEFAULT_CHECKPOINT = Path(str(resources.files(__package__) / "checkpoints" / "dqn.pt"))
@@ -45,19 +45,28 @@ def _checkpoint_path(checkpoint: str | Path | None) -> str:
     return str(DEFAULT_CHECKPOINT if checkpoint is None else checkpoint)
 
 
+def _warm_up_instance() -> Instance:
+    """Eight beam nodes on a ring and home above it: the smallest instance worth one rollout."""
+    ring = [[800.0 * np.cos(a), 800.0 * np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    return Instance.from_dict({
+        "format": FORMAT, "name": "warm-up", "n_beams": 3, "home": 0, "isocenter_mm": [0.0, 0.0, 0.0],
+        "coords_mm": [[0.0, 0.0, 800.0], *ring], "spread_K": 0.002, "return_home": True,
+        "structures": {"PTV": {"role": "target", "weight": 1.0}, "OAR": {"role": "oar", "weight": 1.0}},
+        "dose": {"PTV": [0.0] + [1.0] * 8, "OAR": [0.0] + [0.1 * (k + 1) for k in range(8)]}})
+
+
 @lru_cache(maxsize=4)
 def _loaded(path: str):
     """(network, training-domain ranges) of a checkpoint, loaded once per process, then run
     once on a tiny instance: torch's one-time set-up (0.3-0.8 s on the first forward pass)
     happens here, outside every timed solve, not inside the first job's time limit."""
-    from ckboo.generator import GeneratorConfig, ParametricDoseSource, random_instance
+    # torch is imported only when a DQN solver is built, not by every `import solvers`
     from ckboo.rl.checkpoint import load_checkpoint
     from ckboo.rl.policy import greedy_decode
 
     net, meta = load_checkpoint(path)
-    tiny = random_instance(0, GeneratorConfig(n_beam_nodes=8, n_beams=3), source=ParametricDoseSource())
     with torch_threads(INFERENCE_THREADS):
-        greedy_decode(net, [tiny])
+        greedy_decode(net, [_warm_up_instance()])
     return net, meta.get("domain") or {}
 
 
@@ -67,7 +76,7 @@ def _network(path: str):
 
 def domain_warnings(instance: Instance, checkpoint: str) -> list[str]:
     """What of ``instance`` lies outside the checkpoint's training domain (empty: nothing)."""
-    from ckboo.rl.domain import outside
+    from ckboo.rl.domain import outside  # torch, as above
 
     ranges = _loaded(checkpoint)[1]
     if not ranges:
@@ -128,7 +137,7 @@ class DqnGreedy(_CheckpointSolver):
     ``train_dqn --reorder true``) keeps the network's beams and puts them in the best of the
     orders that relocation, 2-opt and or-opt reach from the rollout's order and from four
     classical constructions of a path through the same beams
-    (:func:`solvers.ils.best_order` with ``multistart``; with ``augment``, every view's rollout
+    (:func:`solvers.local_search.best_order` with ``multistart``; with ``augment``, every view's rollout
     before the best is kept). The set is the network's decision; the order of 25 points is a
     small path problem that a local search settles in milliseconds, and the paper's MDP, which
     only appends, cannot repair it: on validation the shipped checkpoint's plain rollout is
@@ -159,7 +168,12 @@ class DqnGreedy(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import DecodeTimeout, augmented_decode, greedy_or_backtrack, objective_of
+        from ckboo.rl.policy import (  # torch, as above
+            DecodeTimeout,
+            augmented_decode,
+            greedy_or_backtrack,
+            objective_of,
+        )
 
         t0 = time.perf_counter()
         net = _network(self.checkpoint)
@@ -229,7 +243,7 @@ class DqnSearch(_CheckpointSolver):
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
-        from ckboo.rl.policy import DecodeTimeout, sample_decode
+        from ckboo.rl.policy import DecodeTimeout, sample_decode  # torch, as above
 
         t0 = time.perf_counter()
         tracker = stop.start(t0)

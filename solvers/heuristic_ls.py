@@ -11,7 +11,7 @@ from ckboo.solution import Solution
 from ckboo.stop import Stop
 from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
-from solvers.ils import polish
+from solvers.local_search import polish
 
 # the polish budget of heuristic-ls and dqn-search: work, so results depend on the seed only
 SEARCH_STOP = Stop(max_stall=100, max_iterations=2000)

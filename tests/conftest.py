@@ -12,6 +12,8 @@ import pytest
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.instance import Instance
 
+REPO = Path(__file__).resolve().parents[1]  # the checkout the tests run in (compare.py, scripts/)
+
 
 def tiny_dict() -> dict:
     """home (0,0,2); beams on the unit circle at +x, +y, -x; isocenter at the origin."""

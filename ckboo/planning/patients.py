@@ -9,7 +9,7 @@
 The node sets are limited by the robot's workspace (:class:`ckboo.planning.nodes.Workspace`), so
 no beam enters through the scanned length's ends and some must cross lung or mediastinum.
 
-Regenerate the instance files (bit-identical; the dose matrices go to ``.cache/dose``)::
+Regenerate the instance files (bit-identical; the dose matrices go to the user's cache, :mod:`ckboo.cache`)::
 
     python -m ckboo.planning.patients --write
 """
@@ -28,9 +28,10 @@ from scipy.ndimage import binary_dilation
 from tqdm import tqdm
 
 from ckboo.atomic import write_atomic
+from ckboo.cache import user_cache_dir
 from ckboo.generator import DEFAULT_K
 from ckboo.instance import FORMAT, Instance, save_instance
-from ckboo.paths import PATIENTS_DIR, REPO_ROOT
+from ckboo.paths import PATIENTS_DIR
 from ckboo.planning.dose_engine import (
     BeamGeometry,
     BeamModel,
@@ -44,7 +45,7 @@ from ckboo.planning.nodes import NodeSet, Workspace, cyberknife_nodes
 from ckboo.planning.phantom import Phantom, PhantomSpec, build_phantom
 from ckboo.planning.scoring import FINE_MARGIN_MM, DoseRows, dose_rows
 
-CACHE_DIR = REPO_ROOT / ".cache" / "dose"
+CACHE_DIR = user_cache_dir("dose")
 ENGINE_VERSION = "pb-2"
 OARS = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
 

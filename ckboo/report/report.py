@@ -25,14 +25,14 @@ import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
 from ckboo.fingerprint import current_best_known, fingerprint
-from ckboo.paths import REPO_ROOT, RESULTS_DIR, output_file
+from ckboo.paths import DATA_ROOT, checkout_root, output_file
 from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
 from ckboo.report import paper
 
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
             "matplotlib", "tqdm")
 OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
-GENERALIZATION_CSV = RESULTS_DIR / "bench" / "generalization.csv"
+GENERALIZATION_CSV = Path("results") / "bench" / "generalization.csv"
 RUN_MARKER = "ckboo-run/1"  # run.json files this suite wrote carry it; cleanup trusts no other
 
 
@@ -107,12 +107,16 @@ def cpu_identity(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str]:
 def git_state(out_dir: Path | None = None) -> dict[str, Any]:
     """Commit and whether tracked files differ from it, the output folder aside (a run
     rewrites the tracked results/ itself)."""
+    root = checkout_root()
+    if root is None:
+        return {"commit": None, "dirty": None}
+
     def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()
     spec = ["--", "."]
-    if out_dir is not None and REPO_ROOT in Path(out_dir).resolve().parents:
-        spec.append(f":(exclude){Path(out_dir).resolve().relative_to(REPO_ROOT)}")
+    if out_dir is not None and root in Path(out_dir).resolve().parents:
+        spec.append(f":(exclude){Path(out_dir).resolve().relative_to(root)}")
     try:
         return {"commit": git("rev-parse", "HEAD"),
                 "dirty": bool(git("status", "--porcelain", "--untracked-files=no", *spec))}
@@ -400,7 +404,7 @@ def stale_sets(g: pd.DataFrame, df: pd.DataFrame | None = None) -> list[str]:
         recorded = part["instances_sha256"].iloc[0] if "instances_sha256" in part else None
         where = part["instances"].iloc[0] if "instances" in part else None
         if (not isinstance(recorded, str) or not isinstance(where, str)
-                or fingerprint(REPO_ROOT / where) != recorded):
+                or fingerprint(DATA_ROOT / where) != recorded):
             out.append(str(name))
     if df is not None:
         for (inst, method), obj in df.set_index(["instance", "method"])["objective"].items():

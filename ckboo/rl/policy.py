@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ckboo.instance import Instance
+from ckboo.objective import evaluate
 from ckboo.rl.env import BatchEnv, InstanceTensors, stack_instances
 from ckboo.rl.model import QNetwork
 
@@ -203,6 +204,4 @@ def sample_decode(net: QNetwork, inst: Instance, k: int, tau: float, seed: int,
 
 
 def objective_of(insts: list[Instance], seqs: list[list[int]]) -> np.ndarray:
-    from ckboo.objective import evaluate
-
     return np.array([evaluate(i, s).total for i, s in zip(insts, seqs, strict=True)])

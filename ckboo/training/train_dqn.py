@@ -75,7 +75,7 @@ from ckboo.training.demonstrations import (
     margin_loss,
     set_margin_loss,
 )
-from solvers.ils import best_order
+from solvers.local_search import best_order
 
 
 @dataclass

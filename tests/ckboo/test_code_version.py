@@ -77,7 +77,7 @@ def test_each_solver_keys_on_its_own_code():
                                                                     "solvers.dqn"))
     assert {"solvers.cpsat", "ckboo.lp_bounds", "ckboo.bounds", "solvers.ils"} <= cpsat
     assert "solvers.cpsat" not in heur and "ckboo.lp_bounds" not in heur | dqn
-    assert {"ckboo.rl.model", "ckboo.rl.env", "solvers.ils"} <= dqn
+    assert {"ckboo.rl.model", "ckboo.rl.env", "solvers.local_search"} <= dqn
     for shared in ("ckboo.objective", "ckboo.instance", "ckboo.jobs", "solvers"):
         assert shared in cpsat and shared in heur and shared in dqn
     assert not NOT_RESULT_CODE & (cpsat | heur | dqn)

@@ -1,5 +1,5 @@
 from ckboo.fingerprint import fingerprint, instance_files, reevaluates, relative
-from ckboo.paths import REPO_ROOT
+from ckboo.paths import DATA_ROOT
 
 
 def test_fingerprint_follows_names_and_bytes_of_the_set(tmp_path):
@@ -21,7 +21,7 @@ def test_fingerprint_follows_names_and_bytes_of_the_set(tmp_path):
 
 
 def test_relative_paths_are_repository_relative():
-    assert relative(REPO_ROOT / "instances" / "validation") == "instances/validation"
+    assert relative(DATA_ROOT / "instances" / "validation") == "instances/validation"
 
 
 def test_a_row_reevaluates_only_on_the_instance_it_was_made_on():

@@ -21,9 +21,8 @@ from ckboo.executors import ProcessExecutor
 from ckboo.generator import GeneratorConfig, random_instance, write_set
 from ckboo.instance import Instance
 from ckboo.jobstore import OutputDirError, RunLock
-from ckboo.paths import REPO_ROOT
 from ckboo.stop import Stop
-from tests.conftest import assert_table1_recomputable
+from tests.conftest import REPO, assert_table1_recomputable
 
 COLS = ["instance", "method", "objective", "arm_distance_mm", "sequence", "status"]
 
@@ -42,7 +41,7 @@ def _table(out: Path) -> pd.DataFrame:
 
 def _cli(args: list[str], **kw) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "compare.py", *args, "--no-progress"], cwd=REPO_ROOT,
+    return subprocess.Popen([sys.executable, "compare.py", *args, "--no-progress"], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -72,7 +71,7 @@ def test_kill_9_then_resume_recomputes_nothing_finished(inst_dir, tmp_path):
     assert 3 <= stored < 12
     assert all(json.loads(f.read_text())["status"] == "feasible" for f in (out / "jobs").glob("*.json"))
     done = subprocess.run([sys.executable, "compare.py", *args, "--out", str(out), "--no-progress"],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert not list((out / "jobs").glob(".*.tmp"))  # the resumed run removed any it found
     assert f"{12 - stored} jobs solved, {stored} read back" in done.stdout

@@ -6,7 +6,7 @@ from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.objective import evaluate
 from ckboo.registry import make_solver
 from ckboo.stop import Stop
-from solvers.ils import TourState, best_order, cheapest_insertion, polish
+from solvers.local_search import TourState, best_order, cheapest_insertion, polish
 from tests.solvers.test_baselines import _with_forbidden
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from ckboo.cli import main
 from ckboo.fingerprint import fingerprint
-from ckboo.paths import PATIENTS_DIR, REPO_ROOT
+from ckboo.paths import DATA_ROOT, PATIENTS_DIR
 from ckboo.report import paper, report
 from tests.conftest import assert_table1_recomputable
 
@@ -160,7 +160,7 @@ def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
     # a single-instance set whose objective differs from this run's Table 1 is flagged stale
     where = "instances/patients/patient1.json"
     row = {"set": "patient1", "method": "ils", "n_instances": 1, "mean_objective": 11.5,
-           "mean_gap": 0.0, "instances": where, "instances_sha256": fingerprint(REPO_ROOT / where)}
+           "mean_gap": 0.0, "instances": where, "instances_sha256": fingerprint(DATA_ROOT / where)}
     pd.DataFrame([row]).to_csv(csv, index=False)
     t1 = pd.DataFrame([{"instance": "patient1", "method": "ils", "objective": 10.7}])
     assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
