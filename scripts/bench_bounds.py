@@ -39,9 +39,12 @@ from ckboo.executors import make_executor  # noqa: E402
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
 from ckboo.instance import load_instance  # noqa: E402
 from ckboo.jobstore import JobStore  # noqa: E402
-from ckboo.paths import INSTANCES_DIR, RESULTS_DIR  # noqa: E402
+from ckboo.paths import INSTANCES_DIR  # noqa: E402
 from ckboo.report.figures import save_figure  # noqa: E402
 from ckboo.stop import Stop  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench"
 CHECKPOINTS_S = (10.0, 60.0, 600.0)

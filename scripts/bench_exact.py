@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+from pathlib import Path
 
 from ckboo.generator import GeneratorConfig, instance_set, random_instance
 from ckboo.harness import SolverSpec, solve_all
-from ckboo.paths import RESULTS_DIR
 from ckboo.stop import Stop
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench" / "exact.csv"
 FIELDS = ["experiment", "instance", "solver", "formulation", "hint", "time_limit_s", "wall_s",

@@ -28,11 +28,13 @@ import pandas as pd
 from tqdm import tqdm
 
 from ckboo.bench_io import merge_groups
-from ckboo.paths import RESULTS_DIR
 from ckboo.planning.fmo import FluenceOptimizer, default_protocol
 from ckboo.planning.patients import PATIENTS, load_patient
 from ckboo.report.report import cpu_model
 from ckboo.threads import set_job_threads
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench" / "fmo.csv"
 

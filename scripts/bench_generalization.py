@@ -71,9 +71,12 @@ from ckboo.fingerprint import (
 )
 from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
 from ckboo.jobstore import JobStore
-from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
+from ckboo.paths import INSTANCES_DIR
 from ckboo.stop import Stop
 from solvers.dqn import DEFAULT_CHECKPOINT
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "ils", "random")
 # the plain rollout of the same dqn rows (the paper's decoding), read from their extras: no

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
@@ -29,7 +30,10 @@ from ckboo.bounds import instance_bound
 from ckboo.fingerprint import table1_best_known
 from ckboo.instance import load_instance
 from ckboo.lp_bounds import pair_lp_bound, sdp_bound
-from ckboo.paths import INSTANCES_DIR, RESULTS_DIR
+from ckboo.paths import INSTANCES_DIR
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench" / "pair_lp.csv"
 PROFILE = RESULTS_DIR / "bench" / "pair_lp_profile.csv"

@@ -30,8 +30,11 @@ from ckboo.atomic import write_text_atomic
 from ckboo.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 from ckboo.harness import SolverSpec, load_all, make_jobs, run, table1
 from ckboo.jobstore import JobStore
-from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
+from ckboo.paths import INSTANCES_DIR
 from ckboo.registry import solver_names
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench" / "runner.csv"
 KEY_COLS = ["instance", "method", "objective", "sequence", "status"]

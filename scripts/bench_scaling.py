@@ -28,8 +28,10 @@ from ckboo.executors import ProcessExecutor
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run
 from ckboo.jobstore import JobStore
-from ckboo.paths import REPO_ROOT, RESULTS_DIR
 from ckboo.stop import Stop
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 MS = (50, 100, 200, 400, 1000)
 NS = (10, 25, 50)

@@ -10,17 +10,20 @@ weights) on every scanned 3 mm voxel, and compare the Table 2 metrics of the two
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from ckboo.bench_io import merge_groups
-from ckboo.paths import RESULTS_DIR
 from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
 from ckboo.planning.dvh import oar_metrics, target_metrics
 from ckboo.planning.fmo import FluenceOptimizer
 from ckboo.planning.patients import OARS, PATIENTS, load_patient, shape_field
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 OUT = RESULTS_DIR / "bench" / "scoring.csv"
 

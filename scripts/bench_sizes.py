@@ -24,7 +24,9 @@ from tqdm import tqdm
 from ckboo.atomic import write_text_atomic
 from ckboo.generator import GeneratorConfig, random_instance
 from ckboo.instance import save_instance
-from ckboo.paths import REPO_ROOT, RESULTS_DIR
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 MEMORY_TARGET_GB = 3.0
 CHILD = r"""
@@ -33,6 +35,7 @@ import solvers
 from ckboo.instance import load_instance
 from ckboo.registry import make_solver
 from ckboo.threads import set_job_threads
+
 set_job_threads(1)
 inst = load_instance(sys.argv[1])
 s = make_solver(sys.argv[2])

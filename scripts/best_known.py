@@ -38,8 +38,11 @@ from ckboo.harness import SolverSpec, load_all, make_jobs, run
 from ckboo.instance import Instance
 from ckboo.jobstore import JobStore
 from ckboo.lp_bounds import reporting_bound
-from ckboo.paths import INSTANCES_DIR, REPO_ROOT, RESULTS_DIR
+from ckboo.paths import INSTANCES_DIR
 from ckboo.stop import Stop
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 EXACT_TABLE = RESULTS_DIR / "bench" / "exact600" / "table1.csv"
 

@@ -15,8 +15,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ckboo.paths import RESULTS_DIR  # noqa: E402
 from ckboo.planning.patients import PATIENTS, load_patient  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
+RESULTS_DIR = REPO_ROOT / "results"
 
 COLORS = {"Target": "red", "Right Lung": "tab:cyan", "Left Lung": "tab:blue", "Ribs": "goldenrod",
           "Heart": "tab:pink", "Esophagus": "tab:orange", "Spinal Cord": "yellow",

@@ -26,8 +26,9 @@ from ckboo.atomic import write_text_atomic
 from ckboo.bench_io import median_time_by_size, time_exponent
 from ckboo.fingerprint import reevaluates
 from ckboo.instance import load_instance
-from ckboo.paths import REPO_ROOT
 from ckboo.report.report import budgets_text, fmt_number
+
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 
 
 def replace_block(text: str, name: str, body: str, where: Path) -> str:
