@@ -1,6 +1,6 @@
-"""Entry point: ``python compare.py --patients all`` or ``--instances DIR``; see ``--help``."""
+"""``python compare.py --patients all``: the comparison (``ckboo compare``); see ``--help``."""
 
-from ckboo.cli import main
+from ckboo.cli import compare_main
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(compare_main())

@@ -1,8 +1,8 @@
 """ckboo: CyberKnife beam-orientation and trajectory optimization, compared reproducibly."""
 
-from ckboo.instance import Instance, InstanceError, load_instance, save_instance
-from ckboo.objective import Breakdown, SequenceError, evaluate
-from ckboo.solution import Solution
+from ckboo.core.instance import Instance, InstanceError, load_instance, save_instance
+from ckboo.core.objective import Breakdown, SequenceError, evaluate
+from ckboo.core.solution import Solution
 
 __all__ = [
     "Breakdown", "Instance", "InstanceError", "SequenceError", "Solution", "evaluate",

@@ -1,58 +1,73 @@
-"""``python compare.py``: run the solvers, the fluence optimization and the report.
+"""``ckboo``: one command with subcommands (``python -m ckboo`` is the same).
 
-Writes into ``--out`` (default ``results/``): table1.csv, table2.csv, clinical_check.csv, the
-figures, report.md, run.json and the job store ``jobs/`` (one file per finished job, written
-as it finishes). The same command again reads finished jobs back instead of solving them, so a
-killed or interrupted run resumes where it stopped (``--fresh`` recomputes everything).
+    ckboo compare --patients all          the comparison, tables and report (= python compare.py)
+    ckboo export-dicom patient1 --method ils --out DIR
+    ckboo train dqn --seed 0 --out runs/dqn
+    ckboo generate --set validation --out instances/validation
+    ckboo patients --write
 
-Default budgets are each solver's own deterministic work budget (``Solver.default_stop``): the
-same command gives the same objectives and sequences on any machine, busy or idle.
-``--time-limit`` makes it a wall-clock study instead. Every command-line value is checked and
-the output folder is prepared and locked before any work starts.
+This module only parses and checks the command line and calls the library: the comparison is
+:func:`ckboo.pipeline.reproduce`, the rest as each subcommand says. A bad command line exits 2
+before any work starts; a failed job or plan exits 1; Ctrl-C exits 130 with every finished
+job kept.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import signal
 import sys
 import threading
-import time
+from collections.abc import Callable
 from pathlib import Path
 
-from ckboo import harness
-from ckboo.atomic import write_text_atomic
-from ckboo.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S, make_executor
-from ckboo.jobstore import JobStore, OutputDirError, RunLock, prepare_out_dir
-from ckboo.registry import solver_names, solvers_with_role
-from ckboo.report import report
-from ckboo.stop import Stop
+from ckboo.core.instance import save_instance
+from ckboo.core.paths import PATIENTS_DIR
+from ckboo.core.registry import solver_names, solvers_with_role
+from ckboo.core.stop import Stop
+from ckboo.core.validation import MAX_NODES
+from ckboo.data.family import FAMILY_SIZE, GENERALIZATION_DIR, write_generalization_suite
+from ckboo.data.generator import MODES, SET_SIZE, GeneratorConfig, write_set
+from ckboo.pipeline import Interrupted, OutputDirError, Reproduction, reproduce
+from ckboo.planning.dicom_export import export_plan, sequence_from_results
+from ckboo.planning.fmo import FluenceOptimizer
+from ckboo.planning.patients import PATIENTS, load_patient, patient_instance
+from ckboo.planning.plan_quality import format_table2
+from ckboo.report.tables import format_table1
+from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S
+from ckboo.runner.run import SelectionError, SolverSpec, check_solver_names, instance_files, patient_files
+from ckboo.runner.sweep import SweepError, load_sweep
 
 PAPER_EXACT_TIME_LIMIT = 3600.0
 EXIT_BAD_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 
-def build_parser() -> argparse.ArgumentParser:
+class UsageError(ValueError):
+    pass
+
+
+# ----- compare ----------------------------------------------------------------------------------
+def compare_parser(prog: str = "ckboo compare") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="compare.py",
-        description="Compare beam-orientation/trajectory solvers on CyberKnife instances.")
+        prog=prog, description="Compare beam-orientation/trajectory solvers on CyberKnife "
+        "instances: Table 1 and 2, the clinical check, figures and report.md in --out.")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--patients", metavar="all|NAME,...",
-                     help="phantom patients under instances/patients (default: all)")
+                     help=f"phantom patients shipped in {PATIENTS_DIR.name}/ (default: all)")
     src.add_argument("--instances", metavar="PATH",
                      help="an instance file, a directory of them, or a comma-separated list")
     src.add_argument("--config", type=Path, metavar="SWEEP.toml",
-                     help="a sweep: instances x solvers (parameters, stops) x seeds (ckboo/sweep.py)")
+                     help="a sweep: instances x solvers (parameters, stops) x seeds "
+                          "(format: ckboo/runner/sweep.py)")
     p.add_argument("--solvers", metavar="NAME,...",
                    help=f"solvers to run (default: all registered: {', '.join(solver_names())})")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="a wall-clock study: every solver gets S seconds instead of its work "
-                        "budget (results then depend on the machine's speed and load)")
+                   help="S > 0: a wall-clock study, every solver gets S seconds instead of its "
+                        "work budget (results then depend on the machine's speed and load)")
     p.add_argument("--exact-time-limit", type=float, default=None, metavar="S",
-                   help="wall-clock limit of the exact solver only (cpsat), seconds")
+                   help="S > 0: wall-clock limit of the exact solver only (cpsat), seconds")
     p.add_argument("--paper", action="store_true",
                    help=f"the paper's budget: the exact solver runs {PAPER_EXACT_TIME_LIMIT:g} s per "
                         "patient (its Gurobi limit); about 3 h for the three patients")
@@ -60,14 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results", metavar="DIR",
                    help="output directory (default: results/ in the current folder)")
     p.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="run jobs in N local processes (default 1: in this process)")
+                   help="N >= 1: run jobs in N local processes (default 1: in this process)")
     p.add_argument("--threads", type=int, default=None, metavar="T",
-                   help="threads per job (CP-SAT workers, torch threads); default: the cores "
-                        "divided by --workers. A timing study beside other work needs it set")
+                   help="T >= 1 threads per job (CP-SAT workers, torch threads); default: the "
+                        "cores divided by --workers. A timing study beside other work needs it set")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="send the jobs to this Dask distributed scheduler instead")
     p.add_argument("--wall-cap", type=float, default=DEFAULT_SAFETY_CAP_S, metavar="S",
-                   help="safety cap on the wall time of a work budget; a job that runs past "
+                   help="S > 0: safety cap on the wall time of a work budget; a job that runs past "
                         f"2x its limit + {OVERRUN_GRACE_S:g} s is recorded as failed: timeout "
                         f"(default {DEFAULT_SAFETY_CAP_S:g})")
     p.add_argument("--fresh", action="store_true", help="recompute every job (clear the job store)")
@@ -78,16 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class UsageError(ValueError):
-    pass
-
-
 def _positive_seconds(flag: str, v: float | None) -> None:
     if v is not None and not (math.isfinite(v) and v > 0):
         raise UsageError(f"{flag} must be a finite number of seconds > 0 (value: {v})")
 
 
-def check_args(args: argparse.Namespace) -> None:
+def check_compare_args(args: argparse.Namespace) -> None:
     for flag, v in (("--time-limit", args.time_limit), ("--exact-time-limit", args.exact_time_limit),
                     ("--wall-cap", args.wall_cap)):
         _positive_seconds(flag, v)
@@ -110,10 +121,10 @@ def check_args(args: argparse.Namespace) -> None:
                          "and --paper")
 
 
-def solver_specs(args: argparse.Namespace) -> list[harness.SolverSpec]:
+def solver_specs(args: argparse.Namespace) -> list[SolverSpec]:
     names = [s.strip() for s in args.solvers.split(",") if s.strip()] if args.solvers else solver_names()
     names = list(dict.fromkeys(names))  # a name given twice runs once
-    harness.check_solver_names(names)
+    check_solver_names(names)
     exact = set(solvers_with_role("exact"))
     exact_limit = args.exact_time_limit
     if exact_limit is None and args.paper:
@@ -125,148 +136,226 @@ def solver_specs(args: argparse.Namespace) -> list[harness.SolverSpec]:
             stop = Stop(time_limit_s=args.time_limit)
         if n in exact and exact_limit is not None:
             stop = Stop(time_limit_s=exact_limit)
-        specs.append(harness.SolverSpec(n, stops=(stop,) if stop is not None else ()))
+        specs.append(SolverSpec(n, stops=(stop,) if stop is not None else ()))
     return specs
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
+def _compare_plan(args: argparse.Namespace) -> tuple[list[Path], list[SolverSpec], tuple[int, ...],
+                                                     bool, float]:
+    """(instance files, solver specs, seeds, fmo, wall cap) from the command line or its sweep."""
+    if args.config is None:
+        paths = (instance_files(args.instances) if args.instances
+                 else patient_files(args.patients or "all"))
+        return paths, solver_specs(args), (args.seed,), not args.no_fmo, args.wall_cap
+    try:
+        sweep = load_sweep(args.config)
+    except SweepError as exc:
+        raise UsageError(str(exc)) from None
+    paths = (instance_files(",".join(sweep.instances)) if sweep.instances
+             else patient_files(sweep.patients or "all"))
+    return (paths, list(sweep.solvers), sweep.seeds, sweep.fmo and not args.no_fmo,
+            sweep.wall_cap_s or args.wall_cap)
+
+
+def compare(argv: list[str], prog: str = "ckboo compare") -> int:
+    args = compare_parser(prog).parse_args(argv)
     if threading.current_thread() is threading.main_thread():
         # Ctrl-C must reach the runner as KeyboardInterrupt, also where the shell started this
         # process with SIGINT ignored (a background job of a script)
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        check_args(args)
-        fmo = not args.no_fmo
-        seeds: tuple[int, ...] = (args.seed,)
-        wall_cap = args.wall_cap
-        if args.config is not None:
-            from ckboo.sweep import SweepError, load_sweep
-
-            try:
-                sweep = load_sweep(args.config)
-            except SweepError as exc:
-                raise UsageError(str(exc)) from None
-            specs = list(sweep.solvers)
-            paths = (harness.instance_files(",".join(sweep.instances)) if sweep.instances
-                     else harness.patient_files(sweep.patients or "all"))
-            seeds, fmo = sweep.seeds, sweep.fmo and not args.no_fmo
-            wall_cap = sweep.wall_cap_s or wall_cap
-        else:
-            specs = solver_specs(args)
-            paths = (harness.instance_files(args.instances) if args.instances
-                     else harness.patient_files(args.patients or "all"))
-        paths = list(dict.fromkeys(Path(p).resolve() for p in paths))  # a file given twice runs once
-        out = prepare_out_dir(Path(args.out))
-        lock = RunLock(out).acquire()
-    except (UsageError, harness.SelectionError, OutputDirError) as exc:
-        print(f"compare.py: error: {exc}", file=sys.stderr)
+        check_compare_args(args)
+        paths, specs, seeds, fmo, wall_cap = _compare_plan(args)
+    except (UsageError, SelectionError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
+    command = " ".join(["python compare.py" if prog == "compare.py" else prog, *argv])
     try:
-        return _run(argv, args, specs, paths, seeds, fmo, wall_cap, out)
-    except KeyboardInterrupt:  # after the solving (plan quality, report): every job is stored
-        print(f"\ncompare.py: interrupted; the finished jobs are kept in {out / 'jobs'}; run the "
-              "same command again to finish", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    finally:
-        lock.release()
-
-
-def _run(argv, args, specs, paths, seeds, fmo, wall_cap, out: Path) -> int:
-    t_start = time.perf_counter()
-    wall: dict[str, float] = {}
-    items = harness.load_all(paths)
-    for it in items:
-        if it.error:
-            print(f"compare.py: error: {it.error}", file=sys.stderr)
-    store = JobStore(out)
-    store.remove_partial_writes()  # a killed run's half-done writes; we hold the folder's lock
-    if args.fresh:
-        n = store.clear()
-        if n:
-            print(f"--fresh: removed {n} stored job(s)", file=sys.stderr)
-    jobs = harness.make_jobs(items, specs, seeds, wall_cap_s=wall_cap)
-    n_jobs = len({j.key for j in jobs})
-    try:
-        executor = make_executor(args.workers, args.scheduler, safety_cap_s=wall_cap,
-                                 threads=args.threads)
-    except OSError as exc:
-        print(f"compare.py: error: {exc}", file=sys.stderr)
+        res = reproduce(paths, specs, seeds=seeds, out=args.out, fmo=fmo, workers=args.workers,
+                        scheduler=args.scheduler, threads=args.threads, wall_cap_s=wall_cap,
+                        fresh=args.fresh, progress=not args.no_progress, command=command)
+    except (OutputDirError, OSError) as exc:  # an unusable --out, an unreachable scheduler
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
-    try:
-        result = harness.run(jobs, executor, store=store, progress=not args.no_progress)
-    except harness.Interrupted as exc:
+    except Interrupted as exc:
         r = exc.result
-        print(f"\ncompare.py: interrupted: {r.finished} of {n_jobs} jobs finished "
-              f"and are kept in {store.dir}; run the same command again to resume "
+        print(f"\n{prog}: interrupted: {r.finished} of {len({j.key for j in r.jobs})} jobs finished "
+              f"and are kept in {Path(args.out) / 'jobs'}; run the same command again to resume "
               "(--fresh to start over)", file=sys.stderr)
         return EXIT_INTERRUPTED
-    finally:
-        if hasattr(executor, "close"):
-            executor.close()
-    wall["solve"] = time.perf_counter() - t_start
-    errors: dict[str, str] = {}
-    pq = None
-    if fmo:
-        t0 = time.perf_counter()
-        pq = harness.plan_quality(result, items, out, progress=not args.no_progress)
-        errors = pq.errors
-        wall["plan_quality"] = time.perf_counter() - t0
-        for e in errors.values():
-            print(f"compare.py: error: {e}", file=sys.stderr)
-    df = harness.table1(result, items, monitor_units=pq.monitor_units if pq else None,
-                        errors=errors)
-    written = [harness.write_table1(df, out)]
-    print(harness.format_table1(df))
-    t2 = pq.table2 if pq is not None else None
-    checks = pq.checks if pq is not None else None
-    if t2 is not None and checks is not None and len(t2):
-        from ckboo.planning.plan_quality import format_table2
+    except KeyboardInterrupt:  # after the solving (plan quality, report): every job is stored
+        print(f"\n{prog}: interrupted; the finished jobs are kept in {Path(args.out) / 'jobs'}; "
+              "run the same command again to finish", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    _print_reproduction(res, prog)
+    return res.exit_code
 
-        written.append(harness.write_csv(t2, out / "table2.csv"))
-        written.append(harness.write_csv(checks, out / "clinical_check.csv"))
-        print("\n" + format_table2(t2))
-        failed_checks = checks[~checks["passed"]]
-        print(f"\nclinical check: {len(checks) - len(failed_checks)}/{len(checks)} constraints met"
+
+def _print_reproduction(res: Reproduction, prog: str) -> None:
+    for e in [*res.load_errors, *res.plan_errors.values()]:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+    print(format_table1(res.table1))
+    if res.table2 is not None and res.checks is not None and len(res.table2):
+        checks = res.checks
+        print("\n" + format_table2(res.table2))
+        failed = checks[~checks["passed"]]
+        print(f"\nclinical check: {len(checks) - len(failed)}/{len(checks)} constraints met"
               + "".join(f"\n  FAIL {r.instance} / {r.method}: {r.constraint} ({r.value:.2f})"
-                        for r in failed_checks.itertuples()))
-    failed = df[df["status"] == "failed"]
-    code = 1 if len(failed) or errors else 0
-    t0 = time.perf_counter()
-    report_figures = report.make_figures(df, items, out, pq.figures if pq else [])
-    wall["report_figures"] = time.perf_counter() - t0
-    wall["total"] = time.perf_counter() - t_start
-    files = [*written, *[f for fs in report_figures.values() for f in fs]]
-    names = [str(Path(f).relative_to(out)) for f in files] + ["report.md"]
-    budgets = {j.method: {"solver": j.solver, "kind": j.stop.kind, **j.stop.as_dict(),
-                          "params": {k: str(v) for k, v in j.params.items()}} for j in jobs}
-    info = report.run_info(argv=argv, seeds=list(seeds), budgets=budgets, fmo=fmo, wall_s=wall,
-                           files=[*names, "run.json"], exit_code=code, out_dir=out,
-                           execution={"executor": getattr(executor, "name", "serial"),
-                                      "workers": getattr(executor, "workers", 1),
-                                      "threads_per_job": executor.threads,
-                                      "jobs": n_jobs,
-                                      "computed": result.computed, "reused": result.reused})
-    rel = {k: [str(Path(f).relative_to(out)) for f in v] for k, v in report_figures.items()}
-    write_text_atomic(out / "report.md", report.write_report(
-        df=df, t2=t2, checks=checks, info=info, figures=rel))
-    for warning in report.remove_stale(out, keep=[*names, "run.json"]):
-        print(f"compare.py: warning: {warning}", file=sys.stderr)
-    info["file_hashes"] = report.file_hashes(out, names)
-    write_text_atomic(out / "run.json", json.dumps(info, indent=2) + "\n")
-    n_fig = len(names) - len(written) - 1
-    print(f"\nwrote {len(names) + 1} files to {out}: report.md, run.json, "
-          + ", ".join(Path(f).name for f in written) + f" and {n_fig} figures"
-          + f" ({wall['total']:.0f} s; {result.computed} jobs solved, {result.reused} read back "
-            f"from {out / 'jobs'})")
-    hit_cap = sum(1 for j, o in result.pairs() if j.stop.kind == "work" and o.solution is not None
-                  and o.solution.extras.get("stopped_by") == "time")
-    if hit_cap:
-        print(f"compare.py: warning: {hit_cap} job(s) with a work budget stopped at the wall "
-              "cap (--wall-cap); their results depend on the machine's speed", file=sys.stderr)
-    if code:
-        print(f"compare.py: {len(failed)} job(s) failed, {len(errors)} plan-quality error(s)",
+                        for r in failed.itertuples()))
+    n_fig = len(res.info["files"]) - len(res.written)
+    tables = [p.name for p in res.written if p.suffix == ".csv"]
+    print(f"\nwrote {len(res.info['files'])} files to {res.out}: report.md, run.json, "
+          + ", ".join(tables) + f" and {n_fig} figures"
+          + f" ({res.info['wall_s']['total']:.0f} s; {res.computed} jobs solved, {res.reused} read "
+            f"back from {res.out / 'jobs'})")
+    for w in res.warnings:
+        print(f"{prog}: warning: {w}", file=sys.stderr)
+    n_failed = int((res.table1["status"] == "failed").sum())
+    if res.exit_code:
+        print(f"{prog}: {n_failed} job(s) failed, {len(res.plan_errors)} plan-quality error(s)",
               file=sys.stderr)
-    return code
 
+
+# ----- export-dicom, generate, patients, train ----------------------------------------------------
+def export_dicom(argv: list[str], prog: str = "ckboo export-dicom") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Export one method's plan on a phantom "
+                                "patient as DICOM-RT (CT series, RTSTRUCT, RTPLAN, RTDOSE).")
+    p.add_argument("patient", choices=sorted(PATIENTS))
+    p.add_argument("--method", required=True, help="a method of RESULTS/table1.csv, e.g. ils")
+    p.add_argument("--out", type=Path, required=True, help="folder for the DICOM files")
+    p.add_argument("--results", type=Path, default=Path("results"),
+                   help="the results folder whose table1.csv holds the plan (default: results)")
+    a = p.parse_args(argv)
+    try:
+        seq = sequence_from_results(a.results, a.patient, a.method)
+    except (OSError, ValueError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_USAGE
+    patient = load_patient(a.patient)
+    plan = FluenceOptimizer(patient).solve(seq)
+    paths = export_plan(patient, plan, a.method, a.out)
+    print(f"wrote {len(paths)} DICOM files to {a.out} ({len(seq)} beams, "
+          f"{plan.total_mu:.0f} MU per fraction)")
+    return 0
+
+
+def _int_in(lo: int, hi: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is outside [{lo}, {hi}]")
+        return v
+    return parse
+
+
+def generate(argv: list[str], prog: str = "ckboo generate") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Write a fixed instance set: validation or "
+                                "test (the paper's distribution, seeded), or the held-out "
+                                "generalization families. The shipped sets regenerate bit for bit.")
+    p.add_argument("--set", choices=["validation", "test", "generalization"], required=True)
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"output folder (generalization: default {GENERALIZATION_DIR})")
+    p.add_argument("--size", type=_int_in(1, 100_000), default=None,
+                   help=f"instances in the set, 1-100000 (default {SET_SIZE}; generalization: "
+                        f"{FAMILY_SIZE} per family)")
+    p.add_argument("--mode", choices=list(MODES), default="sphere",
+                   help="validation/test: node layout (default sphere)")
+    p.add_argument("--nodes", type=_int_in(2, MAX_NODES - 1), default=100,
+                   help=f"validation/test: beam nodes per instance, 2-{MAX_NODES - 1} (default 100)")
+    p.add_argument("--n-beams", type=_int_in(1, MAX_NODES - 2), default=25,
+                   help="validation/test: beams to select, 1 to nodes - 1 (default 25)")
+    a = p.parse_args(argv)
+    if a.set == "generalization":
+        out = a.out or GENERALIZATION_DIR
+        paths = write_generalization_suite(out, a.size or FAMILY_SIZE)
+    else:
+        if a.out is None:
+            p.error("--out is required for --set validation/test")
+        if a.n_beams >= a.nodes:
+            p.error(f"--n-beams must be below --nodes ({a.n_beams} >= {a.nodes})")
+        out = a.out
+        cfg = GeneratorConfig(n_beam_nodes=a.nodes, n_beams=a.n_beams, mode=a.mode)
+        paths = write_set(a.set, out, cfg, a.size or SET_SIZE)
+    print(f"wrote {len(paths)} instances to {out}")
+    return 0
+
+
+def patients(argv: list[str], prog: str = "ckboo patients") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Build the phantom patients' dose matrices "
+                                "(cached per user) and instance files (bit-identical to the shipped).")
+    p.add_argument("--patients", default="all", help=f"all or NAME,... of {', '.join(PATIENTS)}")
+    p.add_argument("--write", action="store_true", help="write the instance files to --out")
+    p.add_argument("--out", type=Path, default=PATIENTS_DIR, help=f"default {PATIENTS_DIR}")
+    p.add_argument("--no-cache", action="store_true", help="recompute the dose matrices")
+    a = p.parse_args(argv)
+    names = list(PATIENTS) if a.patients == "all" else [n.strip() for n in a.patients.split(",")]
+    unknown = [n for n in names if n not in PATIENTS]
+    if unknown:
+        p.error(f"unknown patient(s) {unknown}; available: {', '.join(PATIENTS)}")
+    for name in names:
+        pat = load_patient(name, use_cache=not a.no_cache)
+        inst = patient_instance(pat)
+        nnz = pat.dose.primary.nnz + pat.dose.scatter.nnz
+        print(f"{name}: {inst.n_nodes - 1} beams, {pat.dose.primary.shape[1]} beamlets, "
+              f"{pat.voxel_index.size} voxels, {nnz / 1e6:.1f} M nonzeros, "
+              f"dose {pat.build_seconds:.1f} s")
+        if a.write:
+            print(f"  wrote {save_instance(inst, a.out / f'{name}.json')}")
+    return 0
+
+
+def _train_dqn(argv: list[str], prog: str) -> int:
+    from ckboo.training import train_dqn  # torch: loaded only when training, not for every command
+
+    return train_dqn.main(argv, prog=prog)
+
+
+TRAINERS = {"dqn": _train_dqn}  # the learned solvers' training programs
+
+
+def train(argv: list[str], prog: str = "ckboo train") -> int:
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in TRAINERS:
+        known = ", ".join(TRAINERS)
+        print(f"usage: {prog} SOLVER [options]   (SOLVER: {known}; {prog} SOLVER --help for its "
+              "options)", file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"{prog}: error: no trainer for {argv[0]!r}; trainers: {known}", file=sys.stderr)
+            return EXIT_BAD_USAGE
+        return 0
+    return TRAINERS[argv[0]](argv[1:], prog=f"{prog} {argv[0]}")
+
+
+# name -> (what it does, the function that parses the rest of the command line and runs it)
+COMMANDS: dict[str, tuple[str, Callable[..., int]]] = {
+    "compare": ("run the solvers, fluence optimization, tables and report (= python compare.py)",
+                compare),
+    "export-dicom": ("export a plan on a phantom patient as DICOM-RT", export_dicom),
+    "train": ("train a learned solver (dqn)", train),
+    "generate": ("write the validation, test or generalization instance sets", generate),
+    "patients": ("build the phantom patients' dose matrices and instance files", patients),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        width = max(map(len, COMMANDS))
+        lines = [f"  {name:<{width}}  {what}" for name, (what, _) in COMMANDS.items()]
+        text = ("usage: ckboo COMMAND [options]   (ckboo COMMAND --help for its options)\n\n"
+                "CyberKnife beam-orientation and trajectory optimization, compared reproducibly.\n\n"
+                "commands:\n" + "\n".join(lines))
+        bad = bool(argv) and argv[0] not in ("-h", "--help")
+        print(text, file=sys.stderr if bad else sys.stdout)
+        if bad:
+            print(f"ckboo: error: unknown command {argv[0]!r}", file=sys.stderr)
+            return EXIT_BAD_USAGE
+        return 0 if argv else EXIT_BAD_USAGE
+    return COMMANDS[argv[0]][1](argv[1:], prog=f"ckboo {argv[0]}")
+
+
+def compare_main(argv: list[str] | None = None) -> int:
+    """``python compare.py``: the compare subcommand under the design card's name."""
+    return compare(sys.argv[1:] if argv is None else list(argv), prog="compare.py")

@@ -10,8 +10,8 @@ import argparse
 
 import numpy as np
 
-from ckboo.generator import instance_set
-from ckboo.harness import SolverSpec, solve_all
+from ckboo.data.generator import instance_set
+from ckboo.runner.run import SolverSpec, solve_all
 
 
 def main() -> None:

@@ -10,15 +10,15 @@ three patients and the first validation instances, through the one runner and a 
 - ``results/bench/bounds.png``: the picture a Gurobi user expects, one panel per instance.
 
 The first bound events are the certified bounds computed before the search (the QCR /
-combinatorial bound of ``ckboo/bounds.py``, the pair LP and, from 300 s limits on, its Shor SDP
-in ``ckboo/lp_bounds.py``); the best is CP-SAT's objective cut, and their reduced costs fix
+combinatorial bound of ``ckboo/bounds/solver_free.py``, the pair LP and, from 300 s limits on, its Shor SDP
+in ``ckboo/bounds/pair_lp.py``); the best is CP-SAT's objective cut, and their reduced costs fix
 variables against the warm start. Later events are CP-SAT's own, on that reduced model.
 
     python scripts/bench_bounds.py --patients-limit 600 --validation 10 --validation-limit 60 \
         --workers 2 --threads 1
 
 ``--instances patient1`` reruns those instances only and replaces their rows in both CSVs,
-keeping the others' (``ckboo.bench_io``).
+keeping the others' (``ckboo.runner.bench``).
 """
 
 from __future__ import annotations
@@ -34,14 +34,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from ckboo.bench_io import chosen_groups, merge_groups  # noqa: E402
-from ckboo.executors import make_executor  # noqa: E402
-from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run  # noqa: E402
-from ckboo.instance import load_instance  # noqa: E402
-from ckboo.jobstore import JobStore  # noqa: E402
-from ckboo.paths import INSTANCES_DIR  # noqa: E402
+from ckboo.core.instance import load_instance  # noqa: E402
+from ckboo.core.paths import INSTANCES_DIR  # noqa: E402
+from ckboo.core.stop import Stop  # noqa: E402
 from ckboo.report.figures import save_figure  # noqa: E402
-from ckboo.stop import Stop  # noqa: E402
+from ckboo.runner.bench import chosen_groups, merge_groups, run_jobs  # noqa: E402
+from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
@@ -116,15 +114,14 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     if only is not None:
         groups = [([p for p in paths if p.stem in only], limit) for paths, limit in groups]
-    store = JobStore(a.out / "bounds")
     rows, final = [], []
     for paths, limit in groups:
         if not paths:
             continue
         items = [LoadedInstance(p, load_instance(p)) for p in paths]
         spec = SolverSpec("cpsat", params={"profile": True}, stops=(Stop(time_limit_s=limit),))
-        res = run(make_jobs(items, [spec], (0,)), make_executor(a.workers, threads=a.threads),
-                  store=store, desc=f"cpsat {limit:g} s")
+        res = run_jobs(make_jobs(items, [spec], (0,)), a.out / "bounds", workers=a.workers,
+                       threads=a.threads, desc=f"cpsat {limit:g} s")
         for job, out in res.pairs():
             sol = out.solution
             if sol is None:

@@ -1,4 +1,4 @@
-"""Benchmark of the exact model and the ILS (issue targets; figures go into the closing note).
+"""Benchmark of the exact model and the ILS: time to a proven optimum, proven gaps by time limit.
 
     python scripts/bench_exact.py small            # 30-node, N = 8: time to proven optimum
     python scripts/bench_exact.py large --instances 2 --limits 10,60,600
@@ -16,9 +16,9 @@ import argparse
 import csv
 from pathlib import Path
 
-from ckboo.generator import GeneratorConfig, instance_set, random_instance
-from ckboo.harness import SolverSpec, solve_all
-from ckboo.stop import Stop
+from ckboo.core.stop import Stop
+from ckboo.data.generator import GeneratorConfig, instance_set, random_instance
+from ckboo.runner.run import SolverSpec, solve_all
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

@@ -1,7 +1,7 @@
 """FMO speed and agreement: L-BFGS-B (the default) against cvxpy + Clarabel (the certifying path)
 on the same problem, one planning round, for each patient's 25-beam plans in results/table1.csv.
 
-Target (issue 15): Clarabel solves the same problem within 2x L-BFGS-B's time, exploiting the
+Target: Clarabel solves the same problem within 2x L-BFGS-B's time, exploiting the
 engine's structure (dose = P x + S t, t = B x: the per-beam scatter stays a factor, so the KKT
 system stays sparse), and L-BFGS-B's objective lies within 0.1 % of Clarabel's optimum.
 Clarabel solves over a working set of rows, grown until no omitted row is active, which makes
@@ -13,7 +13,7 @@ as a planner waits for it) and per solve (``solve_time_ratio``: the optimizer al
     python scripts/bench_fmo.py                 # results/bench/fmo.csv, Clarabel on 1 thread
     python scripts/bench_fmo.py --methods ils,heuristic --patients patient1
 
-A run on some patients replaces their rows and keeps the others' (``ckboo.bench_io``); each
+A run on some patients replaces their rows and keeps the others' (``ckboo.runner.bench``); each
 row names the machine that timed it.
 """
 
@@ -27,11 +27,11 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.bench_io import merge_groups
+from ckboo.core.threads import set_job_threads
 from ckboo.planning.fmo import FluenceOptimizer, default_protocol
 from ckboo.planning.patients import PATIENTS, load_patient
 from ckboo.report.report import cpu_model
-from ckboo.threads import set_job_threads
+from ckboo.runner.bench import merge_groups
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

@@ -1,4 +1,4 @@
-"""Generalization benchmark of the learned solvers (issue 12's targets; figures in the note).
+"""Generalization benchmark of the learned solvers: held-out families, K, budgets, augmentation, threads.
 
     python scripts/bench_generalization.py [--workers 1] [--checkpoint solvers/checkpoints/dqn.pt]
         [--parts families,ksweep,budget,kicks,augment,threads]
@@ -29,7 +29,7 @@ say what the learned start costs. Nothing is chosen here. -> ``results/bench/bud
 ``augment``: greedy dqn over k views of each instance (``dqn`` with ``augment=k``, POMO's
 instance augmentation) against the plain rollout and the heuristic. k is chosen on
 validation among 1, 4, 8, 16, 32: the smallest whose mean gap to the best known is within 5 %
-(issue 12's target), else the best; every other set then runs at that k only (held out).
+(the learned solver's target), else the best; every other set then runs at that k only (held out).
 -> ``results/bench/dqn_augment.csv``.
 
 ``threads``: greedy inference time per 100-node validation instance (20 of them), idle and with
@@ -42,7 +42,7 @@ share (``/proc/stat``, Linux) during them. -> ``results/bench/dqn_threads.csv``.
 Jobs go through the one runner with a job store under ``results/bench/generalization/jobs``
 (not in git), so a rerun computes only what changed. ``--sets a,b`` reruns the families and
 augment parts on those sets only and replaces their rows in the CSVs, keeping every other set's
-(``ckboo.bench_io``; augment still runs validation, where k is chosen): what a changed patient
+(``ckboo.runner.bench``; augment still runs validation, where k is chosen): what a changed patient
 needs, without hours of unchanged sets.
 """
 
@@ -59,21 +59,22 @@ import pandas as pd
 from tqdm import tqdm
 
 import solvers  # noqa: F401
-from ckboo.atomic import write_text_atomic
-from ckboo.bench_io import chosen_groups, merge_groups
-from ckboo.executors import make_executor
-from ckboo.fingerprint import (
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import load_instance
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.core.stop import Stop
+from ckboo.core.threads import torch_threads
+from ckboo.data.fingerprint import (
     current_best_known,
     fingerprint,
     instance_files,
     relative,
     table1_best_known,
 )
-from ckboo.harness import LoadedInstance, SolverSpec, load_all, make_jobs, run
-from ckboo.jobstore import JobStore
-from ckboo.paths import INSTANCES_DIR
-from ckboo.stop import Stop
-from solvers.dqn import DEFAULT_CHECKPOINT
+from ckboo.report.figures import method_color, plt, save_figure
+from ckboo.runner.bench import chosen_groups, merge_groups, run_jobs
+from ckboo.runner.run import LoadedInstance, SolverSpec, load_all, make_jobs
+from solvers.dqn import DEFAULT_CHECKPOINT, INFERENCE_THREADS, DqnGreedy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
@@ -125,7 +126,7 @@ def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc:
                 for j in make_jobs([it], sp if k % 2 == 0 else sp[::-1], [0], wall_cap_s=600.0)]
     else:
         jobs = make_jobs(items, sp, [0], wall_cap_s=600.0)
-    res = run(jobs, make_executor(workers), store=JobStore(BENCH / "generalization"), desc=desc)
+    res = run_jobs(jobs, BENCH / "generalization", workers=workers, desc=desc)
     rows = []
     for job, out in res.pairs():
         s = out.solution
@@ -179,8 +180,6 @@ def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | No
 
 
 def plot(g: pd.DataFrame, path: Path) -> None:
-    from ckboo.report.figures import method_color, plt, save_figure
-
     names = list(dict.fromkeys(g["set"]))
     fig, ax = plt.subplots(figsize=(13, 4.8))
     methods = table_methods(g)
@@ -359,14 +358,12 @@ def threads_part(ckpt: str, repeats: int = THREAD_REPEATS) -> pd.DataFrame:
     instead of whichever ran first or last. A row: the median over all its timings, the 10th
     and 90th percentiles, the lowest and highest block median (the drift between blocks) and
     the CPU steal share during its blocks."""
-    import torch
+    import torch  # this part alone needs torch in this process
 
-    from ckboo.instance import load_instance
+    from ckboo.rl.checkpoint import load_checkpoint
     from ckboo.rl.policy import greedy_decode
-    from ckboo.threads import torch_threads
-    from solvers.dqn import INFERENCE_THREADS, DqnGreedy, _network
 
-    net = _network(ckpt)
+    net, _ = load_checkpoint(ckpt or DEFAULT_CHECKPOINT)
     solver = DqnGreedy(ckpt)
     insts = [load_instance(p) for p in instance_files(sets()["validation"])[:20]]
     default = torch.get_num_threads()

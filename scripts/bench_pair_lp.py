@@ -1,7 +1,7 @@
 """The pair LP bound against the other certified bounds: proven gaps on the patients and the first
 validation instances, the anytime profile of its triangle-cut loop, and the Shor SDP on top.
 
-Targets (issue 14): proven gap <= 5 % on each patient within 600 s on 2 cores; mean proven
+Targets: proven gap <= 5 % on each patient within 600 s on 2 cores; mean proven
 gap <= 8 % on 10 validation instances at 600 s; the default (seconds) <= 12 % on the patients.
 
     python scripts/bench_pair_lp.py                       # results/bench/pair_lp.csv
@@ -24,13 +24,13 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.atomic import write_text_atomic
-from ckboo.bench_io import chosen_groups, merge_groups
-from ckboo.bounds import instance_bound
-from ckboo.fingerprint import table1_best_known
-from ckboo.instance import load_instance
-from ckboo.lp_bounds import pair_lp_bound, sdp_bound
-from ckboo.paths import INSTANCES_DIR
+from ckboo.bounds.pair_lp import pair_lp_bound, sdp_bound
+from ckboo.bounds.solver_free import instance_bound
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import load_instance
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.data.fingerprint import table1_best_known
+from ckboo.runner.bench import chosen_groups, merge_groups
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

@@ -1,4 +1,4 @@
-"""Benchmark of the runner against the sweeps issue's targets (figures go into the note).
+"""Benchmark of the runner: store overhead, resume, parallel speed-up, Dask, the same table under load.
 
     python scripts/bench_runner.py [--size 100] [--skip-dask]
 
@@ -26,12 +26,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from ckboo.atomic import write_text_atomic
-from ckboo.executors import DaskExecutor, ProcessExecutor, SerialExecutor
-from ckboo.harness import SolverSpec, load_all, make_jobs, run, table1
-from ckboo.jobstore import JobStore
-from ckboo.paths import INSTANCES_DIR
-from ckboo.registry import solver_names
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.core.registry import solver_names
+from ckboo.report.tables import table1
+from ckboo.runner.dask_local import local_dask_cluster
+from ckboo.runner.executors import DaskExecutor, ProcessExecutor, SerialExecutor
+from ckboo.runner.run import SolverSpec, load_all, make_jobs, run
+from ckboo.runner.store import JobStore
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
@@ -128,8 +130,6 @@ def main() -> None:
 
     # 4. Dask
     if not a.skip_dask:
-        from ckboo.dask_local import local_dask_cluster
-
         with local_dask_cluster(2) as address:
             ex = DaskExecutor(address)
             dres, td = timed(jobs, ex)

@@ -22,13 +22,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from ckboo.atomic import write_text_atomic
-from ckboo.bench_io import median_time_by_size, time_exponent
-from ckboo.executors import ProcessExecutor
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.harness import LoadedInstance, SolverSpec, make_jobs, run
-from ckboo.jobstore import JobStore
-from ckboo.stop import Stop
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.stop import Stop
+from ckboo.data.generator import GeneratorConfig, random_instance
+from ckboo.report.figures import method_color, plt, save_figure
+from ckboo.runner.bench import fresh_process_executor, median_time_by_size, run_jobs, time_exponent
+from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
@@ -49,8 +48,6 @@ def cell_instances(m: int, n: int, k: int) -> list[LoadedInstance]:
 
 
 def plot(df: pd.DataFrame, path) -> dict[str, float]:
-    from ckboo.report.figures import method_color, plt, save_figure
-
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     exps = {}
     for solver, sub in df[df["n_beams"] == 25].groupby("solver"):
@@ -89,9 +86,8 @@ def main() -> None:
             items = cell_instances(m, n, a.instances)
             jobs += make_jobs(items, fast, [0], wall_cap_s=1800.0)
             jobs += make_jobs(items[: a.cpsat_instances], exact, [0])
-    store = JobStore(REPO_ROOT / "runs" / "bench_scaling")
-    res = run(jobs, ProcessExecutor(a.workers, fresh_process_per_job=True, safety_cap_s=1800.0),
-              store=store, desc="scaling")
+    res = run_jobs(jobs, REPO_ROOT / "runs" / "bench_scaling", desc="scaling",
+                   executor=fresh_process_executor(a.workers, threads=None, safety_cap_s=1800.0))
     rows = []
     for job, out in res.pairs():
         s = out.solution

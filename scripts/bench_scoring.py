@@ -16,11 +16,11 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.bench_io import merge_groups
 from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
 from ckboo.planning.dvh import oar_metrics, target_metrics
 from ckboo.planning.fmo import FluenceOptimizer
 from ckboo.planning.patients import OARS, PATIENTS, load_patient, shape_field
+from ckboo.runner.bench import merge_groups
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

@@ -1,9 +1,11 @@
 """Time and peak memory of each solver across the supported instance sizes.
 
-Each (size, solver) runs in a fresh process (so peak RSS is that solver's alone): load the
-instance file, solve once with the solver's default work budget, report the solve's wall time,
-the process's peak resident memory and the status. Targets (README, "Inputs"): every solver
-answers at the largest supported size (2,000 nodes) and no process needs more than 3 GB.
+Each (size, solver) is a job of the one runner in a fresh worker process (so peak memory is
+that solver's alone), on one thread: solved once with the solver's default work budget; the
+row holds the solve's wall time, the worker's peak resident memory and the status. The job
+store (``runs/bench_sizes``, not in git) makes a killed run resume; ``--fresh`` measures again.
+Targets (docs/reproducibility.md, "Inputs"): every solver answers at the largest supported size
+(2,000 nodes) and no process needs more than 3 GB.
 
     python scripts/bench_sizes.py                  # results/bench/sizes.csv
     python scripts/bench_sizes.py --sizes 100,300 --solvers heuristic,cpsat
@@ -12,40 +14,20 @@ answers at the largest supported size (2,000 nodes) and no process needs more th
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import pandas as pd
-from tqdm import tqdm
 
-from ckboo.atomic import write_text_atomic
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.instance import save_instance
+from ckboo.data.generator import GeneratorConfig, random_instance
+from ckboo.runner.bench import fresh_process_executor, run_jobs, write_csv
+from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
+from ckboo.runner.store import JobStore
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
 
 MEMORY_TARGET_GB = 3.0
-CHILD = r"""
-import json, resource, sys, time
-import solvers
-from ckboo.instance import load_instance
-from ckboo.registry import make_solver
-from ckboo.threads import set_job_threads
-
-set_job_threads(1)
-inst = load_instance(sys.argv[1])
-s = make_solver(sys.argv[2])
-t0 = time.perf_counter()
-sol = s.solve(inst, s.default_stop, seed=0)
-wall = time.perf_counter() - t0
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KB -> GB
-print(json.dumps({"status": sol.status, "objective": sol.objective, "solve_s": wall,
-                  "peak_gb": peak, "warnings": list(sol.extras.get("warnings", []))}))
-"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,32 +35,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="100,300,1000,2000", help="node counts, home included")
     ap.add_argument("--solvers", default="heuristic,random,ils,cpsat,dqn,dqn-search")
     ap.add_argument("--out", type=Path, default=RESULTS_DIR / "bench" / "sizes.csv")
-    ap.add_argument("--timeout", type=float, default=900.0, help="per run, seconds")
+    ap.add_argument("--timeout", type=float, default=900.0, help="wall cap per run, seconds")
+    ap.add_argument("--fresh", action="store_true", help="measure again (clear the job store)")
     a = ap.parse_args(argv)
     sizes = [int(v) for v in a.sizes.split(",")]
     names = [v.strip() for v in a.solvers.split(",")]
+    items = [LoadedInstance(Path(f"n{n}.json"),
+                            random_instance(1, GeneratorConfig(n_beam_nodes=n - 1, n_beams=min(25, n - 1))))
+             for n in sizes]
+    jobs = make_jobs(items, [SolverSpec(name) for name in names], [0], wall_cap_s=a.timeout)
+    store = REPO_ROOT / "runs" / "bench_sizes"
+    if a.fresh:
+        JobStore(store).clear()
+    res = run_jobs(jobs, store, desc="sizes",
+                   executor=fresh_process_executor(1, threads=1, safety_cap_s=a.timeout))
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        files = {}
-        for n in sizes:
-            inst = random_instance(1, GeneratorConfig(n_beam_nodes=n - 1, n_beams=min(25, n - 1)))
-            files[n] = save_instance(inst, Path(tmp) / f"n{n}.json")
-        for n, name in tqdm([(n, s) for n in sizes for s in names], desc="sizes", unit="run"):
-            try:
-                r = subprocess.run([sys.executable, "-c", CHILD, str(files[n]), name], cwd=REPO_ROOT,
-                                   capture_output=True, text=True, timeout=a.timeout)
-                out = (json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0
-                       else {"status": "failed", "error": r.stderr.strip().splitlines()[-1:]})
-            except subprocess.TimeoutExpired:
-                out = {"status": "timeout"}
-            rows.append({"n_nodes": n, "solver": name, **out})
-            secs, gb = out.get("solve_s", float("nan")), out.get("peak_gb", float("nan"))
-            tqdm.write(f"{n:5d} {name:12s} {out.get('status'):10s} {secs:7.2f} s {gb:5.2f} GB")
+    for job, out in res.pairs():
+        sol = out.solution
+        rows.append({"n_nodes": job.instance.n_nodes, "solver": job.solver,
+                     "status": sol.status if sol else "failed", "objective": sol.objective if sol else None,
+                     "solve_s": out.exec_time_s, "peak_gb": out.peak_rss_mb / 1024.0,
+                     "warnings": list(sol.extras.get("warnings", [])) if sol else [], "error": out.error})
+        r = rows[-1]
+        print(f"{r['n_nodes']:5d} {r['solver']:12s} {r['status']:10s} {r['solve_s']:7.2f} s "
+              f"{r['peak_gb']:5.2f} GB")
     df = pd.DataFrame(rows)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(a.out, df.to_csv(index=False))
+    write_csv(df, a.out, float_format="%.17g")
     ok = df["status"].isin(["feasible", "optimal"]).all()
-    peak = float(df["peak_gb"].max()) if "peak_gb" in df else float("nan")
+    peak = float(df["peak_gb"].max())
     print(f"every solver answered at every size: {ok}; peak memory {peak:.2f} GB "
           f"(target <= {MEMORY_TARGET_GB:g} GB); wrote {a.out}")
     return 0 if ok and peak <= MEMORY_TARGET_GB else 1

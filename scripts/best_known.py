@@ -10,10 +10,11 @@ every CP-SAT row with a sequence in ``results/bench/exact600/table1.csv`` (the 6
 benchmark, ``sweeps/exact600.toml``). Writes ``instances/<set>/best_known.csv`` (instance,
 objective, method, sequence, bound, bound_method) atomically; every objective recomputes from its
 sequence with the shared evaluator, and ``bound`` is the best certified lower bound known: CP-SAT's
-or the one every table reports (:func:`ckboo.lp_bounds.reporting_bound`), as ``bound_method`` says.
+or the one every table reports (:func:`ckboo.bounds.pair_lp.reporting_bound`), as
+``bound_method`` says.
 
 ``--reuse`` keeps the ILS rows of the existing ``best_known.csv`` that are current (their sequence
-gives their objective on today's file, :func:`ckboo.fingerprint.reevaluates`) and were made with
+gives their objective on today's file, :func:`ckboo.data.fingerprint.reevaluates`) and were made with
 the same stopping rule, and runs ILS only for the others (an instance whose row CP-SAT had taken
 over, or a changed file). Why: the ILS part of a 100-instance set is 40-45 minutes on two cores,
 and folding in a new exact benchmark, the usual reason to rerun, needs none of it again. While
@@ -31,15 +32,14 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.atomic import write_text_atomic
-from ckboo.executors import make_executor
-from ckboo.fingerprint import current_rows, reevaluates
-from ckboo.harness import SolverSpec, load_all, make_jobs, run
-from ckboo.instance import Instance
-from ckboo.jobstore import JobStore
-from ckboo.lp_bounds import reporting_bound
-from ckboo.paths import INSTANCES_DIR
-from ckboo.stop import Stop
+from ckboo.bounds.pair_lp import reporting_bound
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import Instance
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.core.stop import Stop
+from ckboo.data.fingerprint import current_rows, reevaluates
+from ckboo.runner.bench import run_jobs
+from ckboo.runner.run import SolverSpec, load_all, make_jobs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
@@ -65,7 +65,7 @@ def main() -> None:
 
 
 def reusable_ils_rows(csv: Path, by_name: dict[str, Instance], method: str) -> dict[str, dict]:
-    """The current rows of an existing best_known.csv (:func:`ckboo.fingerprint.current_rows`)
+    """The current rows of an existing best_known.csv (:func:`ckboo.data.fingerprint.current_rows`)
     made by ``method`` (the ILS label): instance name -> row."""
     return {str(r["instance"]): {"instance": str(r["instance"]), "objective": float(r["objective"]),
                                  "method": method, "sequence": str(r["sequence"]), "bound": math.nan}
@@ -89,8 +89,8 @@ def best_known(which: str, stall: int, workers: int, reuse: bool = False) -> Non
     if todo:
         jobs = make_jobs(todo, [SolverSpec("ils", stops=(stop,))], [0])
         # resumable; not in git
-        store = JobStore(REPO_ROOT / "runs" / f"best_known_{which.replace('/', '_')}")
-        res = run(jobs, make_executor(workers), store=store, desc=f"best known ({which})")
+        res = run_jobs(jobs, REPO_ROOT / "runs" / f"best_known_{which.replace('/', '_')}",
+                       workers=workers, desc=f"best known ({which})")
         for job, out in res.pairs():
             s = out.solution
             rows.append({"instance": job.instance.name, "objective": s.objective, "method": method,

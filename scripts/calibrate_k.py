@@ -11,8 +11,8 @@ import argparse
 import numpy as np
 
 import solvers  # noqa: F401
-from ckboo.generator import VALIDATION_SEED, GeneratorConfig, random_instance
-from ckboo.harness import SolverSpec, solve_all
+from ckboo.data.generator import VALIDATION_SEED, GeneratorConfig, random_instance
+from ckboo.runner.run import SolverSpec, solve_all
 
 
 def main() -> None:

@@ -40,7 +40,7 @@ LATERAL = np.arange(-70.0, 70.01, 0.5)
 # ---------------------------------------------------------------- pyRadPlan (its own venv)
 def pyradplan_case(field_mm: float, lung: bool, res: float) -> tuple[np.ndarray, np.ndarray]:
     """(depth dose on DEPTHS, lateral profile on LATERAL), each normalized to its maximum."""
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # pyRadPlan's venv only
     from pyRadPlan import PhotonPlan, StructureSet, calc_dose_forward, generate_stf
     from pyRadPlan.cst import create_voi
     from pyRadPlan.ct import create_ct
@@ -102,6 +102,7 @@ def write_reference(path: Path) -> None:
 
 # ---------------------------------------------------------------- ckboo (the project's venv)
 def ckboo_case(field_mm: float, lung: bool) -> tuple[np.ndarray, np.ndarray]:
+    # this step runs in the project's venv; the reference step in pyRadPlan's, without ckboo
     from ckboo.planning.dose_engine import BeamGeometry, DensityGrid, beam_dose, square_beamlets
 
     spacing = 1.0
@@ -152,7 +153,7 @@ def compare(reference: Path) -> int:
     import matplotlib.pyplot as plt
     import pandas as pd
 
-    from ckboo.atomic import write_text_atomic
+    from ckboo.core.atomic import write_text_atomic  # the project's venv, as ckboo_case
 
     if not reference.is_file():
         raise SystemExit(f"{reference} not found: run the 'reference' step in pyRadPlan's venv")

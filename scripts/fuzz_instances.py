@@ -1,7 +1,7 @@
 """Fuzz the instance loader: mutated instance files through ``load_instance`` and a solver.
 
 Every file must either load into an instance the solver answers with a valid status, or be
-refused with an :class:`~ckboo.instance.InstanceError`; anything else is a bug, printed with
+refused with an :class:`~ckboo.core.instance.InstanceError`; anything else is a bug, printed with
 the seed that reproduces it. Counts go to stdout and, with ``--out``, to a CSV.
 
     python scripts/fuzz_instances.py --count 10000               # loader + heuristic
@@ -23,13 +23,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers every solver)
-from ckboo.atomic import write_text_atomic
-from ckboo.fuzz import TINY, mutated_file
-from ckboo.instance import InstanceError, load_instance
-from ckboo.paths import INSTANCES_DIR
-from ckboo.registry import make_solver, solver_names
-from ckboo.solution import STATUSES
-from ckboo.threads import set_job_threads
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import InstanceError, load_instance
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.core.registry import make_solver, solver_names
+from ckboo.core.solution import STATUSES
+from ckboo.core.threads import set_job_threads
+from ckboo.data.fuzz import TINY, mutated_file
 
 VALIDATION_DIR = INSTANCES_DIR / "validation"
 

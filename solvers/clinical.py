@@ -13,10 +13,10 @@ import time
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, register
-from ckboo.solution import Solution, make_solution
-from ckboo.stop import NO_LIMIT, Stop
+from ckboo.core.instance import Instance
+from ckboo.core.registry import Solver, register
+from ckboo.core.solution import Solution, make_solution
+from ckboo.core.stop import NO_LIMIT, Stop
 
 
 def serpentine_order(instance: Instance) -> list[int]:

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.solution import Solution, make_solution
+from ckboo.core.instance import Instance
+from ckboo.core.solution import Solution, make_solution
 
 # rank(current node, partial sequence, candidate nodes) -> candidates in the order to try them
 Ranker = Callable[[int, list[int], np.ndarray], np.ndarray]
@@ -32,7 +32,7 @@ class SearchLimitReached(Exception):
 def build_sequence(instance: Instance, rank: Ranker, *, max_expansions: int = 200_000,
                    deadline: float | None = None) -> list[int]:
     """Depth-first construction; the first feasible sequence in ``rank`` order is returned."""
-    reason = instance.infeasibility  # a cheap proof (ckboo/feasibility.py), else None
+    reason = instance.infeasibility  # a cheap proof (ckboo/core/feasibility.py), else None
     if reason:
         raise NoFeasiblePath(reason)
     allowed, home, n_beams = instance.allowed, instance.home, instance.n_beams

@@ -32,8 +32,8 @@ Open paths (``return_home`` false): arcs into home cost 0 (circuit); the lazy mo
 end node joined to home by a fixed edge and to every beam at cost 0.
 
 Before the search (``relaxation``, see RELAXATIONS): certified lower bounds from
-:mod:`ckboo.bounds` and :mod:`ckboo.lp_bounds` (the pair LP; under long wall limits its Shor
-SDP). The best is the objective cut. With a warm start of objective U, each bound's Lagrangian
+:mod:`ckboo.bounds.solver_free` and :mod:`ckboo.bounds.pair_lp` (the pair LP; under long wall
+limits its Shor SDP). The best is the objective cut. With a warm start of objective U, each bound's Lagrangian
 certificate also fixes variables (``fixing``): a beam, pair or edge whose reduced cost exceeds
 U - bound is in no sequence of objective <= U, so the model leaves it out (or forces it). The
 warm start satisfies every fixing (checked), so the reduced model still holds an optimum, and
@@ -51,15 +51,15 @@ import networkx as nx
 import numpy as np
 from ortools.sat.python import cp_model
 
-from ckboo.atomic import write_text_atomic
-from ckboo.bounds import instance_bound
-from ckboo.instance import Instance
-from ckboo.lp_bounds import Fixings, fixings, pair_lp_certificate, sdp_certificate
-from ckboo.objective import evaluate
-from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
-from ckboo.solution import Solution, make_solution
-from ckboo.stop import Stop, Tracker
-from ckboo.threads import job_threads
+from ckboo.bounds.pair_lp import Fixings, fixings, pair_lp_certificate, sdp_certificate
+from ckboo.bounds.solver_free import instance_bound
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import Instance
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import Solver, SolverParameterError, checked_float, checked_int, register
+from ckboo.core.solution import Solution, make_solution
+from ckboo.core.stop import Stop, Tracker
+from ckboo.core.threads import job_threads
 from solvers.construct import NoFeasiblePath, SearchLimitReached
 from solvers.ils import DEFAULT_STOP as ILS_STOP
 from solvers.ils import ils_sequence
@@ -70,7 +70,7 @@ DEFAULT_SCALE = 1e6
 # nodes 5.2 GB and 110 s).
 MAX_EXACT_BEAM_NODES = 300
 FORMULATIONS = ("circuit", "lazy")
-# Lower bounds computed before the search (ckboo/bounds.py, ckboo/lp_bounds.py): "qcr" the
+# Lower bounds computed before the search (ckboo/bounds/solver_free.py, ckboo/bounds/pair_lp.py): "qcr" the
 # solver-free ones only; "pair-lp" adds the pair LP (2-3 s on a 100-node instance, one thread);
 # "sdp" adds its Shor SDP too (70-210 s there); "auto" is the pair LP, and the SDP as well
 # under a wall limit of at least SDP_MIN_TIME_LIMIT_S.

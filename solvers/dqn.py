@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from ckboo.instance import FORMAT, Instance
-from ckboo.objective import evaluate
-from ckboo.registry import Solver, SolverParameterError, checked_float, checked_int, register
-from ckboo.solution import Solution, make_solution
-from ckboo.stop import NO_LIMIT, Stop
-from ckboo.threads import torch_threads
+from ckboo.core.instance import FORMAT, Instance
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import Solver, SolverParameterError, checked_float, checked_int, register
+from ckboo.core.solution import Solution, make_solution
+from ckboo.core.stop import NO_LIMIT, Stop
+from ckboo.core.threads import torch_threads
 from solvers.heuristic import NearestNHeuristic
 from solvers.heuristic_ls import SEARCH_STOP
 from solvers.local_search import best_order, polish
@@ -133,16 +133,15 @@ class DqnGreedy(_CheckpointSolver):
     validation and per set in ``results/bench/dqn_augment.csv``
     (``scripts/bench_generalization.py --parts augment``); the cost grows about linearly in k.
 
-    ``reorder=True`` (the default since the checkpoint was retrained on the final pool with
-    ``train_dqn --reorder true``) keeps the network's beams and puts them in the best of the
-    orders that relocation, 2-opt and or-opt reach from the rollout's order and from four
-    classical constructions of a path through the same beams
-    (:func:`solvers.local_search.best_order` with ``multistart``; with ``augment``, every view's rollout
-    before the best is kept). The set is the network's decision; the order of 25 points is a
-    small path problem that a local search settles in milliseconds, and the paper's MDP, which
-    only appends, cannot repair it: on validation the shipped checkpoint's plain rollout is
-    10.4 % above the best known, its own beams descended from the rollout's order 5.0 %, the
-    best of the five descents 4.4 % (``solvers/checkpoints/README.md``). The row's
+    ``reorder=True`` (the default; the checkpoint was selected decoded so) keeps the network's
+    beams and puts them in the best of the orders that relocation, 2-opt and or-opt reach from
+    the rollout's order and from four classical constructions of a path through the same beams
+    (:func:`solvers.local_search.best_order` with ``multistart``; with ``augment``, every view's
+    rollout before the best is kept). The set is the network's decision; the order of 25 points
+    is a small path problem that a local search settles in milliseconds, and the paper's MDP,
+    which only appends, cannot repair it: on validation the shipped checkpoint's plain rollout
+    is 10.4 % above the best known, its own beams descended from the rollout's order 5.0 %, the
+    best of the five descents 4.4 % (docs/learned.md). The row's
     ``extras['rollout_objective']`` and ``extras['rollout_sequence']`` are the plain rollout's
     (the paper's method, ``reorder=False``), so it can be recomputed from the exported row.
 
@@ -220,15 +219,11 @@ class DqnSearch(_CheckpointSolver):
     improvement or 2,000 in all (work, so the result depends on the seed, not the machine),
     heuristic-ls's. A wall limit counts the rollouts.
 
-    k = 1 (the greedy rollout alone) by default, measured on validation with the shipped
-    checkpoint at the default budget (``runs/tau_val.py``): k = 8 at the former tau = 0.01 gave
-    the same 10.7536, since no sample ever beat the greedy rollout (0 of 100; the samples were
-    35 % above it), and took longer (paired on 30 of the instances, idle, one process: median
-    0.64 s against 0.47 s, the same objective on all 30); k = 8 at tau = 0.001, whose samples do
-    beat it (87 of 100, 0.7 % above it on average), 10.7562; at tau = 0.003, 10.7575. The polish
-    ends on the same plateau from any of these starts. tau = 0.001 is the default for k > 1: the
-    temperature whose samples are near the greedy rollout and differ from it. (k = 8 had been
-    chosen with an earlier checkpoint, whose Q-values were on another scale.)"""
+    k = 1 (the greedy rollout alone) by default, chosen on validation: at k = 8 and tau = 0.01
+    no sample ever beat the greedy rollout (0 of 100), so they only cost time; at tau = 0.001
+    the samples do beat it (87 of 100) and the polish still ends on the same plateau (10.7562
+    against 10.7536). tau = 0.001 is the default for k > 1: samples near the greedy rollout
+    that differ from it (docs/learned.md)."""
 
     name = "dqn-search"
     role = "learned"

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, checked_int, register
-from ckboo.solution import Solution
-from ckboo.stop import NO_LIMIT, Stop
-from ckboo.validation import MAX_NODES
+from ckboo.core.instance import Instance
+from ckboo.core.registry import Solver, checked_int, register
+from ckboo.core.solution import Solution
+from ckboo.core.stop import NO_LIMIT, Stop
+from ckboo.core.validation import MAX_NODES
 from solvers.construct import build_sequence, packaged
 
 DEFAULT_N_NEAREST = 10

@@ -5,10 +5,10 @@ on the learned solver's."""
 
 from __future__ import annotations
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, register
-from ckboo.solution import Solution
-from ckboo.stop import Stop
+from ckboo.core.instance import Instance
+from ckboo.core.registry import Solver, register
+from ckboo.core.solution import Solution
+from ckboo.core.stop import Stop
 from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
 from solvers.local_search import polish

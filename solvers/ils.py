@@ -5,7 +5,7 @@
 2. Best-improvement local search over exchange, 2-opt and or-opt moves
    (:mod:`solvers.local_search`).
 3. Perturbation by a few random exchanges, then local search again; the best tour is kept and
-   each kick starts from it. Stops as its :class:`ckboo.stop.Stop` says: after ``max_stall``
+   each kick starts from it. Stops as its :class:`ckboo.core.stop.Stop` says: after ``max_stall``
    kicks that did not improve the best or ``max_iterations`` kicks in all (then the result
    depends on the seed only, not on the machine's speed), or at the wall limit.
 
@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import math
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, register
-from ckboo.solution import Solution
-from ckboo.stop import Stop, Tracker
+from ckboo.core.instance import Instance
+from ckboo.core.registry import Solver, register
+from ckboo.core.solution import Solution
+from ckboo.core.stop import Stop, Tracker
 from solvers.construct import packaged, sequence_or_raise
 from solvers.heuristic import NearestNHeuristic
 from solvers.local_search import cheapest_insertion, polish

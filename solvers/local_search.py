@@ -23,8 +23,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.stop import Tracker
+from ckboo.core.instance import Instance
+from ckboo.core.stop import Tracker
 
 EPS = 1e-12
 

@@ -12,11 +12,11 @@ import time
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.objective import evaluate
-from ckboo.registry import Solver, checked_int, register
-from ckboo.solution import Solution, make_solution
-from ckboo.stop import NO_LIMIT, Stop
+from ckboo.core.instance import Instance
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import Solver, checked_int, register
+from ckboo.core.solution import Solution, make_solution
+from ckboo.core.stop import NO_LIMIT, Stop
 from solvers.construct import NoFeasiblePath, SearchLimitReached, build_sequence
 
 

@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
-from ckboo.instance import Instance
-from ckboo.registry import Solver, checked_float, register
-from ckboo.solution import Solution, make_solution
-from ckboo.stop import Stop
+from ckboo.core.instance import Instance
+from ckboo.core.registry import Solver, checked_float, register
+from ckboo.core.solution import Solution, make_solution
+from ckboo.core.stop import Stop
 
 SCALE = 1e6
 DEFAULT_STOP = Stop(max_iterations=100)

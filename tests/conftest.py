@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.instance import Instance
+from ckboo.core.instance import Instance
+from ckboo.data.generator import GeneratorConfig, random_instance
 
 REPO = Path(__file__).resolve().parents[1]  # the checkout the tests run in (compare.py, scripts/)
 
@@ -73,9 +73,9 @@ def assert_table1_recomputable(df) -> None:
     """Every number of a table1.csv row equals the evaluator on its instance file + sequence."""
     import math
 
-    from ckboo.instance import load_instance
-    from ckboo.objective import evaluate
-    from ckboo.treatment_time import DEFAULT_TIME_MODEL
+    from ckboo.core.instance import load_instance
+    from ckboo.core.objective import evaluate
+    from ckboo.report.treatment_time import DEFAULT_TIME_MODEL
 
     for _, r in df.iterrows():
         inst = load_instance(r["instance_file"])
@@ -96,7 +96,7 @@ def assert_table1_recomputable(df) -> None:
 @pytest.fixture
 def boom_solver(monkeypatch) -> str:
     """Registers a solver named 'boom' that raises, for the failure-reporting tests."""
-    from ckboo import registry
+    from ckboo.core import registry
 
     class Boom(registry.Solver):
         name = "boom"

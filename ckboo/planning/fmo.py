@@ -38,10 +38,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import minimize
 
+from ckboo.core.threads import job_threads
 from ckboo.planning.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
 from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
 from ckboo.planning.patients import OARS, PatientData, RowSet
-from ckboo.threads import job_threads
 
 CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination (against max(1, |obj|))
 CLARABEL_GAP_ABS = 1e-10  # and its absolute one: it stops at whichever is met first

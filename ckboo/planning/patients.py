@@ -9,14 +9,14 @@
 The node sets are limited by the robot's workspace (:class:`ckboo.planning.nodes.Workspace`), so
 no beam enters through the scanned length's ends and some must cross lung or mediastinum.
 
-Regenerate the instance files (bit-identical; the dose matrices go to the user's cache, :mod:`ckboo.cache`)::
+Regenerate the instance files (bit-identical; the dose matrices go to the user's cache,
+:mod:`ckboo.core.cache`)::
 
-    python -m ckboo.planning.patients --write
+    ckboo patients --write
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import time
 from dataclasses import dataclass
@@ -27,11 +27,10 @@ import scipy.sparse as sp
 from scipy.ndimage import binary_dilation
 from tqdm import tqdm
 
-from ckboo.atomic import write_atomic
-from ckboo.cache import user_cache_dir
-from ckboo.generator import DEFAULT_K
-from ckboo.instance import FORMAT, Instance, save_instance
-from ckboo.paths import PATIENTS_DIR
+from ckboo.core.atomic import write_atomic
+from ckboo.core.cache import user_cache_dir
+from ckboo.core.defaults import DEFAULT_K
+from ckboo.core.instance import FORMAT, Instance
 from ckboo.planning.dose_engine import (
     BeamGeometry,
     BeamModel,
@@ -308,29 +307,3 @@ def patient_instance(patient: PatientData) -> Instance:
                     "engine": ENGINE_VERSION, "dose_unit": "cGy per MU per beamlet"},
     }
     return Instance.from_dict(data, source=patient.name)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Build the phantom patients' dose matrices and "
-                                            "instance files.")
-    p.add_argument("--patients", default="all", help="all or NAME,...")
-    p.add_argument("--write", action="store_true", help=f"write instance files to {PATIENTS_DIR}")
-    p.add_argument("--out", type=Path, default=PATIENTS_DIR)
-    p.add_argument("--no-cache", action="store_true", help="recompute the dose matrices")
-    a = p.parse_args(argv)
-    names = list(PATIENTS) if a.patients == "all" else a.patients.split(",")
-    for name in names:
-        t0 = time.perf_counter()
-        pat = load_patient(name, use_cache=not a.no_cache)
-        inst = patient_instance(pat)
-        nnz = pat.dose.primary.nnz + pat.dose.scatter.nnz
-        print(f"{name}: {inst.n_nodes - 1} beams, {pat.dose.primary.shape[1]} beamlets, "
-              f"{pat.voxel_index.size} voxels, {nnz / 1e6:.1f} M nonzeros, "
-              f"dose {pat.build_seconds:.1f} s, total {time.perf_counter() - t0:.1f} s")
-        if a.write:
-            print(f"  wrote {save_instance(inst, a.out / f'{name}.json')}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

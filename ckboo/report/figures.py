@@ -16,9 +16,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import solvers  # noqa: E402, F401  (registers every solver: colors are their metadata)
-from ckboo.atomic import write_bytes_atomic  # noqa: E402
-from ckboo.instance import Instance  # noqa: E402
-from ckboo.registry import (  # noqa: E402
+from ckboo.core.atomic import write_bytes_atomic  # noqa: E402
+from ckboo.core.instance import Instance  # noqa: E402
+from ckboo.core.registry import (  # noqa: E402
     UnknownSolverError,
     headline_solver,
     solver_class,
@@ -26,6 +26,8 @@ from ckboo.registry import (  # noqa: E402
 )
 
 UNKNOWN_COLOR = "tab:olive"
+# the trainer's baselines (the keys of its summary) and the solvers behind them, colored so
+TRAINING_BASELINES = {"random": "random", "heuristic": "heuristic", "expert": "ils"}
 
 
 def save_figure(fig: plt.Figure, path: Path, dpi: int = 100) -> Path:
@@ -49,9 +51,7 @@ def plot_training(log: Sequence[Mapping[str, float]], base: Mapping[str, float],
     """Mean validation objective of the greedy policy against training time: left, the whole
     range between random's best and worst of 50 (log scale, the paper's view); right, a zoom on
     the DQN beside the heuristic, the demonstrator and the best known (exact) objective."""
-    from ckboo.training.train_dqn import BASELINE_SOLVERS  # the trainer imports this module
-
-    color = {k: method_color(v) for k, v in BASELINE_SOLVERS.items()}  # the trainer's baselines
+    color = {k: method_color(v) for k, v in TRAINING_BASELINES.items()}
     exact_color = method_color(next(iter(solvers_with_role("exact")), ""))
     agent_color = method_color(headline_solver() or "")
     minutes = [float(r["time_s"]) / 60.0 for r in log]

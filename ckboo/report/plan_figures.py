@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ckboo.paths import output_file  # noqa: E402
+from ckboo.core.paths import output_file  # noqa: E402
 from ckboo.planning.dvh import dvh_curve  # noqa: E402
 from ckboo.planning.plan_quality import DVH_STRUCTURES, PatientPlans  # noqa: E402
 from ckboo.report.figures import method_color, save_figure  # noqa: E402

@@ -12,28 +12,22 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
-import subprocess
-import sys
 from collections.abc import Mapping, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 import solvers  # noqa: F401  (registers every solver: the report reads their metadata)
-from ckboo.fingerprint import current_best_known, fingerprint
-from ckboo.paths import DATA_ROOT, checkout_root, output_file
-from ckboo.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
+from ckboo.core.paths import DATA_ROOT, INSTANCES_DIR, output_file
+from ckboo.core.registry import UnknownSolverError, headline_solver, solver_class, solvers_with_role
+from ckboo.core.stop import Stop
+from ckboo.data.fingerprint import current_best_known, fingerprint
 from ckboo.report import paper
+from ckboo.report.figures import plot_training, plot_trajectories
 
-PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
-            "matplotlib", "tqdm")
 OAR_ORDER = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
 GENERALIZATION_CSV = Path("results") / "bench" / "generalization.csv"
-RUN_MARKER = "ckboo-run/1"  # run.json files this suite wrote carry it; cleanup trusts no other
 
 
 def _first_with_role(role: str) -> str:
@@ -74,73 +68,6 @@ def fmt_number(v: Any, fmt: str = ".2f", na: str = "NA") -> str:
 
 def _pct(v: float, na: str = "NA") -> str:
     return na if v is None or math.isnan(v) else f"{v:+.1f} %"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def cpu_identity(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str]:
-    """Family / model / stepping and the widest SIMD the CPU offers. Why: a virtual machine may
-    show only "AMD EPYC" as its model, and numpy's and scipy's floating-point kernels depend on
-    the SIMD width. Two main runs of the same code with the same library versions, on two days,
-    gave the same objective and sequence for every solver (work budgets) but Table 2 metrics up
-    to 1.1 % apart (the iteration-capped L-BFGS-B of the FMO amplifies rounding differences);
-    with the CPU recorded, such a difference can be traced to the host."""
-    try:
-        block = cpuinfo.read_text().split("\n\n", 1)[0]
-    except OSError:
-        return {}
-    fields = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in block.splitlines())}
-    flags = set(fields.get("flags", "").split())
-    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
-    ident = "/".join(fields.get(k, "?") for k in ("cpu family", "model", "stepping"))
-    return {"family_model_stepping": ident, "simd": simd}
-
-
-def git_state(out_dir: Path | None = None) -> dict[str, Any]:
-    """Commit and whether tracked files differ from it, the output folder aside (a run
-    rewrites the tracked results/ itself)."""
-    root = checkout_root()
-    if root is None:
-        return {"commit": None, "dirty": None}
-
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
-                              timeout=10, check=True).stdout.strip()
-    spec = ["--", "."]
-    if out_dir is not None and root in Path(out_dir).resolve().parents:
-        spec.append(f":(exclude){Path(out_dir).resolve().relative_to(root)}")
-    try:
-        return {"commit": git("rev-parse", "HEAD"),
-                "dirty": bool(git("status", "--porcelain", "--untracked-files=no", *spec))}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-
-
-def run_info(*, argv: Sequence[str], seeds: Sequence[int], budgets: Mapping[str, Mapping[str, Any]],
-             fmo: bool, wall_s: Mapping[str, float], files: Sequence[str], exit_code: int,
-             out_dir: Path | None = None, execution: Mapping[str, Any] | None = None
-             ) -> dict[str, Any]:
-    versions = {"python": platform.python_version()}
-    for pkg in PACKAGES:
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
-    return {"format": RUN_MARKER, "command": " ".join(["python compare.py", *argv]),
-            "seeds": list(seeds), "budgets": {k: dict(v) for k, v in budgets.items()},
-            "execution": dict(execution or {}), "fmo": fmo, "git": git_state(out_dir), "versions": versions,
-            "cpu": {"model": cpu_model(), **cpu_identity(), "logical_cores": os.cpu_count(),
-                    "platform": platform.platform()},
-            "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
-            "files": sorted(files), "python_executable": sys.executable}
 
 
 # ---------------------------------------------------------------- derived numbers
@@ -192,8 +119,6 @@ def objective_vs_exact_pct(df: pd.DataFrame, instance: str, method: str) -> floa
 # ---------------------------------------------------------------- markdown pieces
 def budgets_text(budgets: Mapping[str, Mapping[str, Any]]) -> str:
     """'work budgets: ils stall 300, iterations 5000; cpsat dtime 5' or '10 s per solver'."""
-    from ckboo.stop import Stop
-
     if not budgets:
         return "none"
     stops = {m: Stop(**{k: v for k, v in b.items() if k in Stop.__dataclass_fields__})
@@ -292,7 +217,7 @@ OPTIMIZING_ROLES = ("exact", "learned", "heuristic")
 
 def differences_md(df: pd.DataFrame, t2: pd.DataFrame, checks: pd.DataFrame | None,
                    instance: str) -> str:
-    """Whether the patient tells the methods apart (issue 15's test of a benchmark patient): how
+    """Whether the patient tells the methods apart (what makes a patient a benchmark): how
     close the best plan comes to an organ's limit, how far the optimized methods' organ Dmax lie
     apart, and where random's plan stands. Empty when the run has no Table 2 for it."""
     sub = t2[(t2["instance"] == instance) & (t2["metric"] == "Dmax")
@@ -476,7 +401,7 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
           "Paper values copied from its Table 1. *Time* is the headline, like-for-like with the "
           "paper: its Table 1 fit (set-up and beam-on in one fixed part per patient, 20 mm/s, 5.85 s "
           "per node) unchanged. *Time, plan MU* replaces the fit's assumed 12 min of beam-on by "
-          "this plan's MU at 1000 MU/min (`ckboo/treatment_time.py`).", ""]
+          "this plan's MU at 1000 MU/min (`ckboo/report/treatment_time.py`).", ""]
     for inst in instances:
         L += [f"### {inst}", ""] + table1_md(df, inst) + [""]
         ex_gap = _value(df, inst, _exact(), "gap")
@@ -487,8 +412,9 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
         src = bound_origin(df, inst, src)
         L += [f"Proven gap: each row's objective against the best certified lower bound on this "
               f"instance, {fmt_number(bound, '.3f')}, from {src} (`pair-lp`: the LP over chosen "
-              "pairs of `ckboo/lp_bounds.py`, `pair-sdp` its Shor SDP; `qcr`: the convex "
-              "reformulation bound of `ckboo/bounds.py`; all recomputable from the instance file; a "
+              "pairs of `ckboo/bounds/pair_lp.py`, `pair-sdp` its Shor SDP; `qcr`: the convex "
+              "reformulation bound of `ckboo/bounds/solver_free.py`; all recomputable from the instance "
+              "file; a "
               "solver name: the bound that solver proved in this run). `routing` (OR-Tools) "
               "cannot see the spread term; its row is scored with the full objective.", "",
               "Derived: treatment time and objective relative to the clinical path and the exact "
@@ -516,7 +442,7 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
     return "\n".join(L) + "\n"
 
 
-# ---------------------------------------------------------------- figures and the output folder
+# ---------------------------------------------------------------- the report's figures
 FIGURE_TITLES = {
     "anatomy": "The phantom patients: anatomy and the headline method's beams",
     "dvh": "Figure 3 analog: cumulative DVH per patient, 25-beam plans vs the full plan",
@@ -530,8 +456,6 @@ MAX_TRAJECTORY_FIGURES = 12
 def best_known_validation(path: Path | None = None) -> float | None:
     """Mean best-known objective of the validation set (``scripts/best_known.py``), if it is
     computed for every instance file there now (rows from earlier versions do not count)."""
-    from ckboo.paths import INSTANCES_DIR
-
     p = path or INSTANCES_DIR / "validation" / "best_known.csv"
     known = current_best_known(p)
     if not known or len(known) < len(list(p.parent.glob("*.json"))):
@@ -540,10 +464,6 @@ def best_known_validation(path: Path | None = None) -> float | None:
 
 
 def training_figure(out_dir: Path, checkpoint_dir: Path) -> Path | None:
-    import json
-
-    from ckboo.report.figures import plot_training
-
     log_p, sum_p = checkpoint_dir / "train_log.csv", checkpoint_dir / "summary.json"
     if not (log_p.is_file() and sum_p.is_file()):
         return None
@@ -562,8 +482,6 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
                  ) -> dict[str, list[Path]]:
     """The report's figures by kind: the plan-quality ones already drawn, plus the training
     curve (when ``dqn`` ran) and one trajectory figure per instance with dqn and clinical paths."""
-    from ckboo.report.figures import plot_trajectories
-
     figs: dict[str, list[Path]] = {k: [] for k in FIGURE_TITLES}
     figs["anatomy"] = [p for p in plan_figures if p.name.startswith("anatomy_")]
     figs["dvh"] = [p for p in plan_figures if p.name.startswith("dvh_")]
@@ -584,47 +502,3 @@ def make_figures(df: pd.DataFrame, items: Sequence[Any], out_dir: Path, plan_fig
             path = output_file(out_dir, "trajectory", it.name, suffix=".png")
             figs["trajectory"].append(plot_trajectories(it.instance, seqs, path))
     return {FIGURE_TITLES[k]: v for k, v in figs.items()}
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def file_hashes(out_dir: Path, names: Sequence[str]) -> dict[str, str]:
-    """Content hash of each file a run wrote (run.json records them for the next cleanup)."""
-    return {n: _sha256(Path(out_dir) / n) for n in sorted(names) if (Path(out_dir) / n).is_file()}
-
-
-def remove_stale(out_dir: Path, keep: Sequence[str]) -> list[str]:
-    """Delete the files the previous run in ``out_dir`` wrote that this run did not write again
-    (e.g. a dose wash of a method no longer run); returns warnings for what it left alone.
-
-    Only a run.json that this suite wrote (its ``format`` marker) is trusted, and only files
-    whose content still has the hash it recorded are deleted: a user's file, or one edited
-    since, stays."""
-    import json
-
-    prev = out_dir / "run.json"
-    try:
-        info = json.loads(prev.read_text())
-    except (OSError, ValueError):
-        return []
-    if not isinstance(info, dict) or info.get("format") != RUN_MARKER:
-        return [f"{prev}: not written by this suite (no {RUN_MARKER!r} marker); no file removed"]
-    listed = info.get("files", [])
-    hashes = info.get("file_hashes", {})
-    if not isinstance(listed, list) or not isinstance(hashes, dict):
-        return [f"{prev}: unreadable file list; no file removed"]
-    root = out_dir.resolve()
-    warnings = []
-    for name in sorted(set(map(str, listed)) - set(keep)):
-        p = (out_dir / name).resolve()
-        if root not in p.parents or not p.is_file():
-            continue
-        if hashes.get(name) != _sha256(p):
-            warnings.append(f"{p}: left alone, its content is not what the earlier run wrote")
-            continue
-        p.unlink()
-    return warnings

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from ckboo.atomic import write_bytes_atomic
+from ckboo.core.atomic import write_bytes_atomic
 from ckboo.rl.model import ModelConfig, QNetwork
 
 FORMAT = "ckboo-dqn/2"  # /2: per-instance normalized inputs (ckboo.rl.env); /1 nets do not load

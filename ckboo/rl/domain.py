@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ckboo.instance import Instance
+from ckboo.core.instance import Instance
 from ckboo.rl.env import context_features, instance_scales
 
 DESCRIPTOR_KEYS = (

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ckboo.instance import Instance
+from ckboo.core.instance import Instance
 
 
 @dataclass

@@ -10,7 +10,7 @@ One episode is one instance: each action appends a beam (a node index); the epis
 ``n_beams`` of them. With ``insert=True`` it is the insertion MDP instead (each beam enters the
 path where it lengthens it least, :class:`ckboo.rl.env.State`; the MDP of the checkpoints whose
 ``model_config`` says ``insert``), and ``current`` stays at home. ``reset`` takes the next
-instance of ``instances`` (a file, a folder of files, an :class:`~ckboo.instance.Instance` or a
+instance of ``instances`` (a file, a folder of files, an :class:`~ckboo.core.instance.Instance` or a
 list of them; all with one node count, so that the spaces are fixed), in an order drawn from
 the reset seed. Rewards are minus what each step adds to the objective, in objective units:
 an episode's return is minus the shared evaluator's total for the sequence built, so an agent
@@ -27,7 +27,7 @@ of the instance's typical step cost, capped at 1000, 0 where not allowed), ``ste
 the allowed actions. An action outside the mask ends the episode (``terminated``) with reward
 ``-invalid_penalty`` and ``info['invalid_action'] = True``; a dead end (forbidden edges leave no
 allowed action) truncates it with the same penalty. Wrap the trained agent as a
-:class:`~ckboo.registry.Solver` (register it, e.g. through ``CKBOO_PLUGINS``) to compare it through
+:class:`~ckboo.core.registry.Solver` (register it, e.g. through ``CKBOO_PLUGINS``) to compare it through
 the harness.
 """
 
@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ckboo.instance import Instance, load_instance
+from ckboo.core.instance import Instance, load_instance
 from ckboo.rl.env import FEATURE_HIGH, FEATURE_LOW, N_STATIC, BatchEnv, stack_instances
 
 ENV_ID = "ckboo/BeamOrientation-v0"

@@ -18,8 +18,8 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
-from ckboo.instance import Instance
-from ckboo.objective import evaluate
+from ckboo.core.instance import Instance
+from ckboo.core.objective import evaluate
 from ckboo.rl.env import BatchEnv, InstanceTensors, stack_instances
 from ckboo.rl.model import QNetwork
 

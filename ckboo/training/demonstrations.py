@@ -18,9 +18,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ckboo.instance import Instance
-from ckboo.objective import evaluate
+from ckboo.core.instance import Instance
+from ckboo.core.objective import evaluate
+from ckboo.core.stop import Stop
 from ckboo.rl.env import extended_distances, stack_instances
+from solvers.ils import ils_sequence
 
 
 @dataclass(frozen=True)
@@ -31,9 +33,6 @@ class Demonstration:
 
 
 def expert_sequence(instance: Instance, max_stall: int) -> list[int]:
-    from ckboo.stop import Stop
-    from solvers.ils import ils_sequence
-
     seq, _ = ils_sequence(instance, Stop(max_stall=max_stall).start(), seed=0)
     return seq
 

@@ -9,7 +9,7 @@ demonstrations: neither is stored in the checkpoint.) ``--insert true`` trains o
 MDP (:class:`ckboo.rl.env.State`); the expert's paths then become orders of their beams that
 rebuild them by insertion (:func:`ckboo.training.demonstrations.insertion_order`).
 
-Instances come from the training family (:mod:`ckboo.family`: 50-300 nodes, N 10-40, dose
+Instances come from the training family (:mod:`ckboo.data.family`: 50-300 nodes, N 10-40, dose
 scale x0.1-x10, 1-5 OARs, K 0-0.02, caps down to -15 degrees, offsets, forbidden edges, open and
 closed paths), a quarter of the rounds from the paper's distribution (the validation setting).
 Each round is ``n_envs`` instances of one size, played side by side.
@@ -57,18 +57,19 @@ import torch
 from tqdm import tqdm
 
 import solvers  # noqa: F401  (registers the baselines)
-from ckboo.atomic import write_text_atomic
-from ckboo.family import FAMILY_VALIDATION_SEED, family_instance, training_round
-from ckboo.generator import instance_set
-from ckboo.harness import SolverSpec, solve_all
-from ckboo.report.figures import plot_training
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import Instance
+from ckboo.core.stop import Stop
+from ckboo.data.family import FAMILY_VALIDATION_SEED, family_instance, training_round
+from ckboo.data.generator import instance_set
+from ckboo.report.figures import TRAINING_BASELINES, plot_training
 from ckboo.rl.checkpoint import load_checkpoint, save_checkpoint
 from ckboo.rl.domain import DomainRecorder
 from ckboo.rl.env import BatchEnv, InstanceTensors, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, objective_of, softmax_actions
 from ckboo.rl.replay import PrioritizedReplay
-from ckboo.stop import Stop
+from ckboo.runner.run import SolverSpec, solve_all
 from ckboo.training.demonstrations import (
     insertion_order,
     make_demonstrations,
@@ -82,7 +83,7 @@ from solvers.local_search import best_order
 class Args:
     seed: int = 0
     rounds: int = 150  # the work budget: self-play rounds (schedules anneal over it); ~30 min here
-    minutes: float = 180.0  # wall-clock cap (safety only: a run stopped by it says so); issue 12's 3 h
+    minutes: float = 180.0  # wall-clock cap (safety only: a run stopped by it says so)
     out: str = "runs/dqn"
     resume: str = ""
     # model (dim 64 rather than the paper's 128: 2.2x faster on 2 cores, see the README)
@@ -159,14 +160,12 @@ class Round:
                                d.home[t], d.n_beams, d.return_home[t], d.cost_scale[t])
 
 
-# the solvers behind the baseline keys of the training summary (Figure 4 colors them so)
-BASELINE_SOLVERS = {"random": "random", "heuristic": "heuristic", "expert": "ils"}
-
-
 def baselines(val, expert_max_stall: int) -> dict[str, float]:
     """Random, the heuristic and the demonstrator on ``val``, through the one runner."""
-    res = solve_all(val, [SolverSpec("random"), SolverSpec("heuristic"),
-                          SolverSpec("ils", stops=(Stop(max_stall=expert_max_stall),), label="expert")])
+    solver = TRAINING_BASELINES  # summary key -> solver
+    res = solve_all(val, [SolverSpec(solver["random"]), SolverSpec(solver["heuristic"]),
+                          SolverSpec(solver["expert"], stops=(Stop(max_stall=expert_max_stall),),
+                                     label="expert")])
     rnd = [s.extras for s in res.solutions("random")]
     heur = [s.objective for s in res.solutions("heuristic")]
     expert = [s.objective for s in res.solutions("expert")]
@@ -204,200 +203,173 @@ def ratio_to(objs: np.ndarray, ref: np.ndarray) -> float:
     return float(np.mean(objs / ref))
 
 
-def train(a: Args) -> dict:
-    if a.dagger and not (a.set_margin or a.insert):
-        raise ValueError("--dagger true labels a state with the expert's remaining set: it needs "
-                         "--set-margin true (or --insert true)")
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+@dataclass
+class Agent:
+    """The online and target networks, their optimizer, and the counts a checkpoint records."""
+
+    net: QNetwork
+    target: QNetwork
+    opt: torch.optim.Optimizer
+    episodes: int = 0
+    updates: int = 0
+    rounds: int = 0
+
+    @property
+    def cfg(self) -> ModelConfig:
+        return self.net.cfg
+
+
+def make_agent(a: Args, domain: DomainRecorder) -> tuple[Agent, list[dict]]:
+    """A fresh network (or ``a.resume``'s, with its counts, log and training domain), its target
+    copy and Adam. Seeds the global torch generator first: both networks draw their weights
+    from it, in this order."""
     torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    g = torch.Generator().manual_seed(a.seed)
-    torch.set_num_threads(a.threads)
     cfg = ModelConfig(dim=a.dim, heads=a.heads, layers=a.layers, ffn=a.ffn, residual=a.residual,
                       reward_scale=a.reward_scale, correction=a.correction, insert=a.insert)
-    net = QNetwork(cfg)
-    episodes = updates = rounds_played = 0
-    log: list[dict] = []
-    domain = DomainRecorder()
+    net, meta = QNetwork(cfg), {}
     if a.resume:
         net, meta = load_checkpoint(a.resume)
-        cfg = net.cfg
-        episodes, updates, log = meta.get("episodes", 0), meta.get("updates", 0), meta.get("log", [])
-        rounds_played = meta.get("rounds", 0)
         for k, (lo, hi) in meta.get("domain", {}).items():
             domain.lo[k], domain.hi[k] = lo, hi
         domain.count = int(meta.get("domain_count", 0))
     net.train()
-    target = QNetwork(cfg)
+    target = QNetwork(net.cfg)
     target.load_state_dict(net.state_dict())
-    opt = torch.optim.Adam(net.parameters(), lr=a.lr)
-    t0 = time.perf_counter()
-    budget = a.minutes * 60.0
-    val = list(instance_set("validation", size=a.val_size))
-    fam_val = [family_instance(FAMILY_VALIDATION_SEED + k, name=f"family-val-{k:03d}")
-               for k in range(a.family_val_size)]
-    base = baselines(val, a.demo_max_stall)
-    heur_ref = np.array([s.objective for s in solve_all(val + fam_val, [SolverSpec("heuristic")])
-                         .solutions("heuristic")])
+    agent = Agent(net, target, torch.optim.Adam(net.parameters(), lr=a.lr),
+                  episodes=meta.get("episodes", 0), updates=meta.get("updates", 0),
+                  rounds=meta.get("rounds", 0))
+    return agent, list(meta.get("log", []))
 
-    def round_instances(k: int) -> list:
-        insts = training_round(a.train_seed_base + a.seed * 1_000_000 + k, a.n_envs, p_paper=a.p_paper,
-                               lattice_fraction=a.lattice_fraction)
-        for inst in insts:
-            domain.add(inst)
-        return insts
 
-    def play_back(insts: list, seqs: np.ndarray) -> Round:
-        d = stack_instances(insts)
-        env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
-        if cfg.insert:  # the expert's beams in an order that rebuilds its path by insertion
-            seqs = np.array([insertion_order(i, s) for i, s in zip(insts, seqs, strict=True)])
-        r = torch.stack([env.step(torch.as_tensor(seqs[:, t])) for t in range(d.n_beams)], dim=1)
-        return Round(d, env.sequence.numpy(), r.numpy(), a.n_step, a.alpha)
+def round_instances(a: Args, domain: DomainRecorder, k: int) -> list[Instance]:
+    """Round ``k``'s ``n_envs`` training-family instances (one size), recorded in the domain."""
+    insts = training_round(a.train_seed_base + a.seed * 1_000_000 + k, a.n_envs, p_paper=a.p_paper,
+                           lattice_fraction=a.lattice_fraction)
+    for inst in insts:
+        domain.add(inst)
+    return insts
 
-    def play(d: InstanceTensors, tau: float, expert: np.ndarray | None = None) -> Round:
-        """The instances of ``d`` played side by side by the current policy (softmax over
-        Q / tau), one forward pass per step for all of them."""
-        env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
-        rewards = torch.zeros(d.batch, d.n_beams, dtype=torch.float64)
-        with torch.no_grad():
-            while not env.done:
-                t = env.t
-                rewards[:, t] = env.step(softmax_actions(net(env.state()), tau, g))
-        return Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha, expert=expert)
 
-    # ---- demonstrations: expert trajectories on their own rounds (seeds apart from episodes) ----
-    demo_rounds: list[Round] = []
-    demo_objs: list[float] = []
-    if a.n_demos and not a.resume:
-        chunks = [round_instances(900_000 + k) for k in range(max(1, a.n_demos // a.n_envs))]
-        demos = make_demonstrations([i for c in chunks for i in c], a.demo_max_stall, a.workers)
-        demo_objs = [x.objective for x in demos]
-        for k, c in enumerate(chunks):
-            part = demos[k * a.n_envs:(k + 1) * a.n_envs]
-            demo_rounds.append(play_back(c, np.array([x.sequence for x in part])))
-    expert_rounds = list(demo_rounds)  # the expert's own states; DAgger rounds join demo_rounds
-    own: list[Round] = []
-    best = min([r.get("score", r["val_mean"]) for r in log], default=float("inf"))
-    bar = tqdm(total=a.rounds, initial=rounds_played, desc="self-play", unit="round")
-    loss_val = float("nan")
-    pretrain_left = a.pretrain_updates if (demo_rounds and not a.resume) else 0
+def play_back(a: Args, cfg: ModelConfig, insts: list[Instance], seqs: np.ndarray) -> Round:
+    """The expert's paths replayed through the environment: a demonstration round."""
+    d = stack_instances(insts)
+    env = BatchEnv(d, reward_scale=a.reward_scale, insert=cfg.insert)
+    if cfg.insert:  # the expert's beams in an order that rebuilds its path by insertion
+        seqs = np.array([insertion_order(i, s) for i, s in zip(insts, seqs, strict=True)])
+    r = torch.stack([env.step(torch.as_tensor(seqs[:, t])) for t in range(d.n_beams)], dim=1)
+    return Round(d, env.sequence.numpy(), r.numpy(), a.n_step, a.alpha)
 
-    def evaluate_now() -> tuple[float, float]:
-        """(validation mean objective, selection score: mean ratio to the heuristic)."""
-        net.eval()
-        seqs = greedy_decode(net, val + fam_val)
-        if a.reorder:
-            seqs = [best_order(i, q, multistart=True) for i, q in zip(val + fam_val, seqs, strict=True)]
-        objs = objective_of(val + fam_val, seqs)
-        net.train()
-        return float(objs[:len(val)].mean()), ratio_to(objs, heur_ref)
 
-    def td_loss(rnd: Round, b: dict, weights: torch.Tensor, demo: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        d_b = rnd.tensors(b["row"])
-        N = d_b.n_beams
-        prefix = torch.as_tensor(b["prefix"])
-        q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"]), cfg.insert))
-        act = torch.as_tensor(b["action"])
-        q = q_all.gather(1, act[:, None]).squeeze(1)
-        with torch.no_grad():
-            tn = torch.as_tensor(b["t_next"])
-            done = tn >= N
-            s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1), cfg.insert)
-            a2 = net(s2).argmax(1)
-            q2 = target(s2).gather(1, a2[:, None]).squeeze(1)
-            y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
-        loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
-        if demo and (cfg.insert or a.set_margin):  # the expert's decision: the beams still to place
-            expert = remaining_expert_set(q_all, prefix, torch.as_tensor(b["t"]),
-                                          torch.as_tensor(rnd.expert[b["row"]]))
-            loss = loss + a.margin_weight * set_margin_loss(q_all, expert, a.margin).mean()
-        elif demo:
-            loss = loss + a.margin_weight * margin_loss(q_all, act, a.margin).mean()
-        return loss, (q - y).detach()
+def play(a: Args, agent: Agent, d: InstanceTensors, tau: float, g: torch.Generator,
+         expert: np.ndarray | None = None) -> Round:
+    """The instances of ``d`` played side by side by the current policy (softmax over
+    Q / tau), one forward pass per step for all of them."""
+    env = BatchEnv(d, reward_scale=a.reward_scale, insert=agent.cfg.insert)
+    rewards = torch.zeros(d.batch, d.n_beams, dtype=torch.float64)
+    with torch.no_grad():
+        while not env.done:
+            t = env.t
+            rewards[:, t] = env.step(softmax_actions(agent.net(env.state()), tau, g))
+    return Round(d, env.sequence.numpy(), rewards.numpy(), a.n_step, a.alpha, expert=expert)
 
-    def learn(beta: float, use_own: bool) -> float:
-        """One update: TD on one own round's transitions (PER) and on one demonstration round's,
-        the margin loss on the latter."""
-        nonlocal updates
-        loss = torch.zeros(())
-        if use_own:
-            rnd = own[int(rng.integers(len(own)))]
-            idx, b, w = rnd.replay.sample(rng, a.batch, beta)
-            part, td = td_loss(rnd, b, torch.as_tensor(w), demo=False)
-            loss = loss + part
-        if demo_rounds:
-            drnd = demo_rounds[int(rng.integers(len(demo_rounds)))]
-            k = rng.integers(0, drnd.replay.size, a.demo_batch)
-            part, _ = td_loss(drnd, {f: v[k] for f, v in drnd.replay.data.items()},
-                              torch.ones(a.demo_batch), demo=True)
-            loss = loss + part
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), a.grad_clip)
-        opt.step()
-        if use_own:
-            rnd.replay.update_priorities(idx, td.numpy())
-        updates += 1
-        if updates % a.target_sync == 0:
-            target.load_state_dict(net.state_dict())
-        return float(loss.detach())
 
-    def extra() -> dict:
-        return {"episodes": episodes, "updates": updates, "rounds": rounds_played, "log": log,
-                "args": asdict(a), "baselines": base, "domain": domain.ranges(),
-                "domain_count": domain.count}
+def demonstrations(a: Args, cfg: ModelConfig, domain: DomainRecorder) -> tuple[list[Round], list[float]]:
+    """``n_demos`` family instances solved by the ILS expert, on rounds of their own (seeds
+    apart from the self-play episodes), and the expert's objectives."""
+    chunks = [round_instances(a, domain, 900_000 + k) for k in range(max(1, a.n_demos // a.n_envs))]
+    demos = make_demonstrations([i for c in chunks for i in c], a.demo_max_stall, a.workers)
+    rounds = [play_back(a, cfg, c, np.array([x.sequence for x in demos[k * a.n_envs:(k + 1) * a.n_envs]]))
+              for k, c in enumerate(chunks)]
+    return rounds, [x.objective for x in demos]
 
-    evaluated_at = None
-    stopped_by = "rounds"
-    while True:
-        elapsed = time.perf_counter() - t0
-        progress = min(1.0, rounds_played / max(1, a.rounds))
-        finished = (rounds_played >= a.rounds and pretrain_left <= 0) or elapsed >= budget
-        due = pretrain_left <= 0 and (rounds_played % a.eval_every_rounds == 0 or finished)
-        if due and evaluated_at != rounds_played:
-            evaluated_at = rounds_played
-            v, score = evaluate_now()
-            log.append({"time_s": round(elapsed, 1), "episodes": episodes, "updates": updates,
-                        "val_mean": v, "score": score, "loss": loss_val, "phase": "self-play"})
-            if score < best:
-                best = score
-                save_checkpoint(out / "best.pt", net, val_mean=v, score=score, **extra())
-            save_checkpoint(out / "last.pt", net, val_mean=v, score=score, **extra())
-            bar.set_postfix(episodes=episodes, val=f"{v:.3f}", ratio=f"{score:.4f}",
-                            heuristic=f"{base['heuristic']:.3f}")
-        if finished:
-            stopped_by = "rounds" if rounds_played >= a.rounds else "wall-clock cap"
-            break
-        beta = a.beta_start + (1.0 - a.beta_start) * progress
-        if pretrain_left > 0:  # ---- pre-training on the demonstrations alone ----
-            with tqdm(total=pretrain_left, desc="pre-training", unit="update", leave=False) as pbar:
-                for _ in range(pretrain_left):
-                    loss_val = learn(beta, use_own=False)
-                    pbar.update()
-            pretrain_left = 0
-        else:
-            # ---- play a round of episodes side by side ----
-            tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
-            own.append(play(stack_instances(round_instances(rounds_played)), tau))
-            episodes += a.n_envs
-            rounds_played += 1
-            bar.update()
-            if len(own) > a.replay_rounds:
-                own.pop(0)
-            if a.dagger and expert_rounds:  # ---- the policy's own states, the expert's labels ----
-                drnd = expert_rounds[(rounds_played - 1) % len(expert_rounds)]
-                demo_rounds.append(play(drnd.d, tau, expert=drnd.expert))
-            # ---- learn ----
-            for _ in range(a.updates_per_round):
-                loss_val = learn(beta, use_own=True)
-    bar.close()
+
+def evaluate_policy(a: Args, net: QNetwork, insts: list[Instance], n_val: int, heur_ref: np.ndarray
+                    ) -> tuple[float, float]:
+    """(mean objective on the first ``n_val`` instances, the validation set; the selection
+    score: the mean ratio to the heuristic over all), the greedy policy decoded as ``dqn``
+    decodes it."""
+    net.eval()
+    seqs = greedy_decode(net, insts)
+    if a.reorder:
+        seqs = [best_order(i, q, multistart=True) for i, q in zip(insts, seqs, strict=True)]
+    objs = objective_of(insts, seqs)
+    net.train()
+    return float(objs[:n_val].mean()), ratio_to(objs, heur_ref)
+
+
+def td_loss(a: Args, agent: Agent, rnd: Round, b: dict, weights: torch.Tensor, demo: bool
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Double-DQN n-step TD loss (Huber) of a batch, plus the margin loss on a demonstration
+    batch; and the TD errors (the new priorities)."""
+    net, cfg = agent.net, agent.cfg
+    d_b = rnd.tensors(b["row"])
+    N = d_b.n_beams
+    prefix = torch.as_tensor(b["prefix"])
+    q_all = net(State.from_prefixes(d_b, prefix, torch.as_tensor(b["t"]), cfg.insert))
+    act = torch.as_tensor(b["action"])
+    q = q_all.gather(1, act[:, None]).squeeze(1)
+    with torch.no_grad():
+        tn = torch.as_tensor(b["t_next"])
+        done = tn >= N
+        s2 = State.from_prefixes(d_b, prefix, tn.clamp(max=N - 1), cfg.insert)
+        a2 = net(s2).argmax(1)
+        q2 = agent.target(s2).gather(1, a2[:, None]).squeeze(1)
+        y = torch.as_tensor(b["ret"]) + torch.where(done, torch.zeros_like(q2), q2)
+    loss = (weights * torch.nn.functional.smooth_l1_loss(q, y, reduction="none", beta=0.1)).mean()
+    if demo and (cfg.insert or a.set_margin):  # the expert's decision: the beams still to place
+        expert = remaining_expert_set(q_all, prefix, torch.as_tensor(b["t"]),
+                                      torch.as_tensor(rnd.expert[b["row"]]))
+        loss = loss + a.margin_weight * set_margin_loss(q_all, expert, a.margin).mean()
+    elif demo:
+        loss = loss + a.margin_weight * margin_loss(q_all, act, a.margin).mean()
+    return loss, (q - y).detach()
+
+
+def learn(a: Args, agent: Agent, rng: np.random.Generator, own: list[Round], demo_rounds: list[Round],
+          beta: float, use_own: bool) -> float:
+    """One update: TD on one own round's transitions (PER) and on one demonstration round's,
+    the margin loss on the latter; the target network follows every ``target_sync`` updates."""
+    loss = torch.zeros(())
+    if use_own:
+        rnd = own[int(rng.integers(len(own)))]
+        idx, b, w = rnd.replay.sample(rng, a.batch, beta)
+        part, td = td_loss(a, agent, rnd, b, torch.as_tensor(w), demo=False)
+        loss = loss + part
+    if demo_rounds:
+        drnd = demo_rounds[int(rng.integers(len(demo_rounds)))]
+        k = rng.integers(0, drnd.replay.size, a.demo_batch)
+        part, _ = td_loss(a, agent, drnd, {f: v[k] for f, v in drnd.replay.data.items()},
+                          torch.ones(a.demo_batch), demo=True)
+        loss = loss + part
+    agent.opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(agent.net.parameters(), a.grad_clip)
+    agent.opt.step()
+    if use_own:
+        rnd.replay.update_priorities(idx, td.numpy())
+    agent.updates += 1
+    if agent.updates % a.target_sync == 0:
+        agent.target.load_state_dict(agent.net.state_dict())
+    return float(loss.detach())
+
+
+def checkpoint_fields(a: Args, agent: Agent, log: list[dict], base: dict, domain: DomainRecorder
+                      ) -> dict:
+    """What a checkpoint records beside the weights: counts, log, arguments, baselines and the
+    training domain (the solvers warn outside it)."""
+    return {"episodes": agent.episodes, "updates": agent.updates, "rounds": agent.rounds, "log": log,
+            "args": asdict(a), "baselines": base, "domain": domain.ranges(),
+            "domain_count": domain.count}
+
+
+def write_summary(a: Args, out: Path, log: list[dict], base: dict, agent: Agent, domain: DomainRecorder,
+                  demo_objs: list[float], stopped_by: str, minutes: float) -> dict:
+    """summary.json, train_log.csv and training.png beside the checkpoints."""
     _, meta = load_checkpoint(out / "best.pt")
     summary = {"best_val_mean": meta["val_mean"], "best_score": meta["score"],
-               "best_episodes": meta["episodes"], "episodes": episodes, "updates": updates,
-               "rounds": rounds_played, "stopped_by": stopped_by,
-               "minutes": round((time.perf_counter() - t0) / 60.0, 2), "demonstrations": len(demo_objs),
+               "best_episodes": meta["episodes"], "episodes": agent.episodes, "updates": agent.updates,
+               "rounds": agent.rounds, "stopped_by": stopped_by,
+               "minutes": round(minutes, 2), "demonstrations": len(demo_objs),
                "demonstration_mean": float(np.mean(demo_objs)) if demo_objs else float("nan"),
                "validation_baselines": base, "domain": domain.ranges(), "args": asdict(a),
                "torch": torch.__version__}
@@ -410,8 +382,79 @@ def train(a: Args) -> dict:
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def train(a: Args) -> dict:
+    if a.dagger and not (a.set_margin or a.insert):
+        raise ValueError("--dagger true labels a state with the expert's remaining set: it needs "
+                         "--set-margin true (or --insert true)")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(a.seed)
+    g = torch.Generator().manual_seed(a.seed)
+    torch.set_num_threads(a.threads)
+    domain = DomainRecorder()
+    agent, log = make_agent(a, domain)
+    t0 = time.perf_counter()
+    val = list(instance_set("validation", size=a.val_size))
+    fam_val = [family_instance(FAMILY_VALIDATION_SEED + k, name=f"family-val-{k:03d}")
+               for k in range(a.family_val_size)]
+    base = baselines(val, a.demo_max_stall)
+    heur_ref = np.array([s.objective for s in solve_all(val + fam_val, [SolverSpec("heuristic")])
+                         .solutions("heuristic")])
+    demo_rounds, demo_objs = ([], []) if not a.n_demos or a.resume else demonstrations(a, agent.cfg, domain)
+    expert_rounds = list(demo_rounds)  # the expert's own states; DAgger rounds join demo_rounds
+    own: list[Round] = []
+    best = min([r.get("score", r["val_mean"]) for r in log], default=float("inf"))
+    bar = tqdm(total=a.rounds, initial=agent.rounds, desc="self-play", unit="round")
+    loss_val = float("nan")
+    pretrain_left = a.pretrain_updates if (demo_rounds and not a.resume) else 0
+    evaluated_at, stopped_by = None, "rounds"
+    while True:
+        elapsed = time.perf_counter() - t0
+        progress = min(1.0, agent.rounds / max(1, a.rounds))
+        finished = (agent.rounds >= a.rounds and pretrain_left <= 0) or elapsed >= a.minutes * 60.0
+        due = pretrain_left <= 0 and (agent.rounds % a.eval_every_rounds == 0 or finished)
+        if due and evaluated_at != agent.rounds:  # ---- score the greedy policy, keep the best ----
+            evaluated_at = agent.rounds
+            v, score = evaluate_policy(a, agent.net, val + fam_val, len(val), heur_ref)
+            log.append({"time_s": round(elapsed, 1), "episodes": agent.episodes, "updates": agent.updates,
+                        "val_mean": v, "score": score, "loss": loss_val, "phase": "self-play"})
+            fields = checkpoint_fields(a, agent, log, base, domain)
+            if score < best:
+                best = score
+                save_checkpoint(out / "best.pt", agent.net, val_mean=v, score=score, **fields)
+            save_checkpoint(out / "last.pt", agent.net, val_mean=v, score=score, **fields)
+            bar.set_postfix(episodes=agent.episodes, val=f"{v:.3f}", ratio=f"{score:.4f}",
+                            heuristic=f"{base['heuristic']:.3f}")
+        if finished:
+            stopped_by = "rounds" if agent.rounds >= a.rounds else "wall-clock cap"
+            break
+        beta = a.beta_start + (1.0 - a.beta_start) * progress
+        if pretrain_left > 0:  # ---- pre-training on the demonstrations alone ----
+            for _ in tqdm(range(pretrain_left), desc="pre-training", unit="update", leave=False):
+                loss_val = learn(a, agent, rng, own, demo_rounds, beta, use_own=False)
+            pretrain_left = 0
+            continue
+        # ---- play a round of episodes side by side ----
+        tau = a.tau_start * (a.tau_end / a.tau_start) ** progress
+        own.append(play(a, agent, stack_instances(round_instances(a, domain, agent.rounds)), tau, g))
+        agent.episodes += a.n_envs
+        agent.rounds += 1
+        bar.update()
+        if len(own) > a.replay_rounds:
+            own.pop(0)
+        if a.dagger and expert_rounds:  # ---- the policy's own states, the expert's labels ----
+            drnd = expert_rounds[(agent.rounds - 1) % len(expert_rounds)]
+            demo_rounds.append(play(a, agent, drnd.d, tau, g, expert=drnd.expert))
+        for _ in range(a.updates_per_round):  # ---- learn ----
+            loss_val = learn(a, agent, rng, own, demo_rounds, beta, use_own=True)
+    bar.close()
+    return write_summary(a, out, log, base, agent, domain, demo_objs, stopped_by,
+                         (time.perf_counter() - t0) / 60.0)
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     for k, v in asdict(Args()).items():
         kind = type(v)
         if kind is bool:

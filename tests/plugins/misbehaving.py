@@ -4,7 +4,7 @@ CKBOO_PLUGINS=tests.plugins.misbehaving, so that spawned worker processes have t
 import os
 import time
 
-from ckboo.registry import Solver, register
+from ckboo.core.registry import Solver, register
 from solvers.heuristic import NearestNHeuristic
 
 

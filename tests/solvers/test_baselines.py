@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 import solvers  # noqa: F401
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.instance import Instance
-from ckboo.objective import evaluate
-from ckboo.registry import UnknownSolverError, make_solver, solver_names
-from ckboo.stop import Stop
+from ckboo.core.instance import Instance
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import UnknownSolverError, make_solver, solver_names
+from ckboo.core.stop import Stop
+from ckboo.data.generator import GeneratorConfig, random_instance
 from solvers.clinical import serpentine_order
 from tests.conftest import tiny_dict
 

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 import solvers  # noqa: F401
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.objective import evaluate
-from ckboo.registry import make_solver
-from ckboo.stop import Stop
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import make_solver
+from ckboo.core.stop import Stop
+from ckboo.data.generator import GeneratorConfig, random_instance
 from solvers.local_search import TourState, best_order, cheapest_insertion, polish
 from tests.solvers.test_baselines import _with_forbidden
 
@@ -120,7 +120,7 @@ def test_ils_with_forbidden_edges_and_infeasible(tiny_data):
     inst = _with_forbidden(random_instance(77, GeneratorConfig(n_beam_nodes=30, n_beams=8)), 0.5, 3)
     s = make_solver("ils").solve(inst, Stop(max_stall=20, time_limit_s=5), 0)
     assert s.status == "feasible" and evaluate(inst, s.sequence).feasible
-    from ckboo.instance import Instance
+    from ckboo.core.instance import Instance
     tiny_data["forbidden"] = [[1, 2], [1, 3], [2, 3]]
     s = make_solver("ils").solve(Instance.from_dict(tiny_data), seed=0)
     assert s.status == "infeasible"

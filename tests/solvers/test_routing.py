@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 
 import solvers  # noqa: F401  (registers every solver)
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.objective import evaluate
-from ckboo.registry import make_solver
-from ckboo.stop import Stop
+from ckboo.core.objective import evaluate
+from ckboo.core.registry import make_solver
+from ckboo.core.stop import Stop
+from ckboo.data.generator import GeneratorConfig, random_instance
 
 
 @pytest.fixture(scope="module")
@@ -66,10 +66,10 @@ def test_a_search_that_cannot_reach_its_solution_limit_still_ends(tmp_path, monk
     import random
 
     import solvers.routing as routing
-    from ckboo.fuzz import TINY, mutated_file
-    from ckboo.instance import load_instance
-    from ckboo.objective import evaluate
-    from ckboo.registry import make_solver
+    from ckboo.core.instance import load_instance
+    from ckboo.core.objective import evaluate
+    from ckboo.core.registry import make_solver
+    from ckboo.data.fuzz import TINY, mutated_file
 
     path = tmp_path / "m.json"
     path.write_bytes(mutated_file(json.loads(json.dumps(TINY)), random.Random(33)))

@@ -89,7 +89,7 @@ def test_peripheral_dose_follows_petti_2006(distance, published):
     dose = float(prim.sum()) + float(vals.sum())
     assert dose / 100.0 == pytest.approx(published / 100.0, rel=0.1)  # cGy per MU -> fraction
     if distance == 180.0:
-        assert 0.001 <= dose <= 0.002  # the bound: 0.1-0.2 % of MU
+        assert 0.001 <= dose <= 0.002  # the published range: 0.1-0.2 % of MU
 
 
 def test_exponential_falloff_past_buildup():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.ndimage import distance_transform_edt
 
-from ckboo.instance import load_instance
-from ckboo.paths import PATIENTS_DIR
+from ckboo.core.instance import load_instance
+from ckboo.core.paths import PATIENTS_DIR
 from ckboo.planning.dose_engine import (
     BeamGeometry,
     BeamModel,

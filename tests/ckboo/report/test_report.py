@@ -6,10 +6,10 @@ import math
 import pandas as pd
 import pytest
 
-from ckboo.cli import main
-from ckboo.fingerprint import fingerprint
-from ckboo.paths import DATA_ROOT, PATIENTS_DIR
-from ckboo.report import paper, report
+from ckboo.cli import compare
+from ckboo.core.paths import DATA_ROOT, PATIENTS_DIR
+from ckboo.data.fingerprint import fingerprint
+from ckboo.report import outputs, paper, provenance, report
 from tests.conftest import assert_table1_recomputable
 
 
@@ -31,7 +31,7 @@ def test_paper_values_as_published():
 
 
 def _run(args, capsys):
-    code = main([*args, "--no-progress"])
+    code = compare([*args, "--no-progress"])
     out = capsys.readouterr()
     return code, out.out, out.err
 
@@ -47,7 +47,7 @@ def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsy
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     assert {"table1.csv", "report.md", "run.json", "training.png", "trajectory_patient1.png"} <= set(
         info["files"])
-    assert info["seeds"] == [0] and info["fmo"] is False and info["format"] == report.RUN_MARKER
+    assert info["seeds"] == [0] and info["fmo"] is False and info["format"] == provenance.RUN_MARKER
     assert info["budgets"]["dqn"]["time_limit_s"] == 2.0 and info["budgets"]["dqn"]["kind"] == "time"
     assert set(info["file_hashes"]) == set(info["files"]) - {"run.json"}
     assert info["versions"]["torch"].startswith("2.13.0") and info["cpu"]["logical_cores"] >= 1
@@ -78,11 +78,11 @@ def test_reduced_main_command_writes_report_run_json_and_figures(tmp_path, capsy
 
 
 def test_exact_time_limit_and_paper_budget(tmp_path, capsys):
-    from ckboo.cli import build_parser, solver_specs
-    from ckboo.stop import Stop
+    from ckboo.cli import compare_parser, solver_specs
+    from ckboo.core.stop import Stop
 
     def stops(argv):
-        return {s.name: s.stops for s in solver_specs(build_parser().parse_args(argv))}
+        return {s.name: s.stops for s in solver_specs(compare_parser().parse_args(argv))}
 
     # default: each solver's own work budget; --paper: the exact solver gets 3600 s of wall clock
     assert stops(["--solvers", "cpsat,dqn"]) == {"cpsat": (), "dqn": ()}
@@ -127,16 +127,16 @@ def test_cleanup_deletes_only_files_this_suite_wrote(tmp_path):
     out.mkdir()
     (out / "important.txt").write_text("a user's file")
     (out / "run.json").write_text(json.dumps({"files": ["important.txt"]}))  # foreign: no marker
-    warnings = report.remove_stale(out, keep=[])
+    warnings = outputs.remove_stale(out, keep=[])
     assert (out / "important.txt").exists() and "no file removed" in warnings[0]
     (out / "old.png").write_text("ours")
     (out / "edited.png").write_text("ours")
-    info = {"format": report.RUN_MARKER, "files": ["old.png", "edited.png", "../outside.txt"],
-            "file_hashes": report.file_hashes(out, ["old.png", "edited.png"])}
+    info = {"format": provenance.RUN_MARKER, "files": ["old.png", "edited.png", "../outside.txt"],
+            "file_hashes": outputs.file_hashes(out, ["old.png", "edited.png"])}
     (out / "run.json").write_text(json.dumps(info))
     (out / "edited.png").write_text("changed by a user since")
     (tmp_path / "outside.txt").write_text("never ours")
-    warnings = report.remove_stale(out, keep=[])
+    warnings = outputs.remove_stale(out, keep=[])
     assert not (out / "old.png").exists()
     assert (out / "edited.png").exists() and "left alone" in warnings[0]
     assert (tmp_path / "outside.txt").exists()
@@ -211,7 +211,7 @@ def test_cpu_identity_names_family_model_stepping_and_the_widest_simd(tmp_path):
     cpu = "processor\t: {k}\ncpu family\t: 25\nmodel\t\t: 17\nstepping\t: 1\nflags\t\t: fpu {f}\n"
     info = tmp_path / "cpuinfo"
     info.write_text(cpu.format(k=0, f="sse4_2 avx avx2 avx512f") + "\n" + cpu.format(k=1, f="avx2"))
-    assert report.cpu_identity(info) == {"family_model_stepping": "25/17/1", "simd": "avx512f"}
+    assert provenance.cpu_identity(info) == {"family_model_stepping": "25/17/1", "simd": "avx512f"}
     info.write_text(cpu.format(k=0, f="sse4_2 avx2"))
-    assert report.cpu_identity(info)["simd"] == "avx2"
-    assert report.cpu_identity(tmp_path / "missing") == {}
+    assert provenance.cpu_identity(info)["simd"] == "avx2"
+    assert provenance.cpu_identity(tmp_path / "missing") == {}

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import solvers  # noqa: F401
-from ckboo.generator import GeneratorConfig, random_instance
-from ckboo.instance import Instance, load_instance
-from ckboo.objective import evaluate
-from ckboo.paths import INSTANCES_DIR
+from ckboo.core.instance import Instance, load_instance
+from ckboo.core.objective import evaluate
+from ckboo.core.paths import INSTANCES_DIR
+from ckboo.data.generator import GeneratorConfig, random_instance
 from ckboo.rl.domain import DomainRecorder, descriptor, outside
 from ckboo.rl.env import (
     FEATURE_HIGH,
@@ -153,7 +153,7 @@ def test_domain_check_flags_what_lies_outside_and_nothing_inside():
 
 
 def test_shipped_checkpoint_warns_on_a_planted_instance_and_not_on_validation():
-    from ckboo.registry import make_solver
+    from ckboo.core.registry import make_solver
 
     dqn = make_solver("dqn")
     val = [load_instance(p) for p in sorted((INSTANCES_DIR / "validation").glob("*.json"))]

@@ -1,0 +1,584 @@
+"""A linear-programming lower bound that couples the route to the selection: the ``pair-lp``
+bound, certified by weak duality.
+
+The solver-free bounds of :mod:`ckboo.bounds.solver_free` charge every chosen beam half its two cheapest legs
+to *any* node, chosen or not, and convexify the spread with a uniform shift. On patient1 that
+loses 0.5 of travel and 1.4 of spread against the best known plan (bound 9.11 against 10.70).
+This LP sees which pairs are chosen together:
+
+    y_i       beam i is chosen                       sum_i y_i = N
+    Y_ij      beams i and j are both chosen (i < j)  sum_{j != i} Y_ij = (N - 1) y_i,
+                                                      Y_ij <= y_i, Y_ij <= y_j, Y_ij >= y_i + y_j - 1
+    X_ij      the route uses edge ij (allowed only)  X_ij <= Y_ij   (an edge needs both ends)
+    h_i       the route uses home-i (allowed only)   h_i <= y_i,  sum_i h_i = 2 (closed) or 1 (open)
+    degree    sum_j X_ij + h_i = 2 y_i (closed);  = 2 y_i - e_i with sum e = 1, e_i <= y_i (open)
+
+    minimize  sum_i f_i y_i + sum_{i<j} s_ij Y_ij + sum_{i<j} d_ij X_ij + sum_i d_hi h_i
+
+Every sequence gives a feasible 0/1 point of the same cost, so the LP optimum is a lower bound.
+It is the first level of the Sherali-Adams (RLT) hierarchy on the cardinality constraint, with
+the fractional 2-matching (degree) relaxation of the route restricted to chosen pairs.
+
+The value reported is not the LP solver's objective but the Lagrangian dual value of the row
+multipliers it returns, recomputed here (:func:`dual_value`): for min c'v over lo <= A v <= hi
+and the 0..1 box every variable lives in, and any multipliers lam (clipped to the signs the rows
+allow),
+
+    c'v >= sum_k min(0, (c - A' lam)_k) + sum_r min(lam_r lo_r, lam_r hi_r)
+
+by weak duality. So the bound is valid however accurately the LP was solved; a poor solve only
+makes it weaker. It is rounded down to 1e-6.
+
+Two tightenings:
+
+- triangle cuts (``pair_lp_bound(inst, triangle_rounds=R)``): rounds of the most violated
+  Y_ij + Y_ik - Y_jk <= y_i, re-solved from the last basis;
+- the Shor semidefinite constraint [1 y'; y Y] PSD (:func:`sdp_bound`), certified the same way
+  once its multipliers are moved into their dual cones.
+
+The exact solver (``solvers/cpsat.py``) uses them inside its search: the best value as the
+objective cut, and the certificate's reduced costs (:class:`Certificate`) to fix variables
+against its warm start (:func:`fixings`). The tables' bound for every other row is the plain LP
+(:func:`reporting_bound`).
+
+Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
+HiGHS (dual simplex, one thread: deterministic) solves it in 2-5 s. The LP grows with the
+square of the node count: beyond ``MAX_BEAMS`` beams it is not built (the row keeps the
+solver-free bound), so that the bound stays a function of the instance, not of the machine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from ckboo.bounds.solver_free import Bound, floor_bound, instance_bound, single_beam_bound
+from ckboo.core.atomic import write_text_atomic
+from ckboo.core.cache import user_cache_dir
+from ckboo.core.code_version import cached_code_version
+from ckboo.core.instance import Instance
+
+MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
+CACHE_DIR = user_cache_dir("bounds")  # a bound is recomputed from the instance on a miss
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each kind of variable sits in v = [y, Y, X, h, e], and which beams it joins
+    (indices into ``beams``, the instance's beam node ids)."""
+
+    beams: np.ndarray
+    iu: np.ndarray  # pair p = (iu[p], ju[p]) of Y
+    ju: np.ndarray
+    xi: np.ndarray  # edge q = (xi[q], xj[q]) of X
+    xj: np.ndarray
+    pair_of_x: np.ndarray
+    hb: np.ndarray  # beams with an allowed edge to home (h)
+    closed: bool
+    oy: int
+    oY: int
+    oX: int
+    oh: int
+    oe: int
+    nv: int
+
+
+def _layout(inst: Instance) -> _Layout:
+    B = inst.beam_nodes
+    n = len(B)
+    iu, ju = np.triu_indices(n, 1)
+    npair = iu.size
+    # X is undirected: an edge may be used in either allowed direction, at the cheaper one's cost
+    ok = inst.allowed | inst.allowed.T
+    allowed = ok[np.ix_(B, B)][iu, ju]
+    xi, xj = iu[allowed], ju[allowed]
+    nx = xi.size
+    hb = np.flatnonzero(ok[inst.home, B])
+    nh = hb.size
+    closed = bool(inst.return_home)
+    ne = 0 if closed else n
+    oy, oY, oX, oh, oe = 0, n, n + npair, n + npair + nx, n + npair + nx + nh
+    return _Layout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
+                   oy, oY, oX, oh, oe, oe + ne)
+
+
+def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
+    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e] (see :class:`_Layout`), every
+    variable in [0, 1]."""
+    lay = _layout(inst)
+    B, home, N = inst.beam_nodes, inst.home, inst.n_beams
+    n = len(B)
+    iu, ju, xi, xj, hb = lay.iu, lay.ju, lay.xi, lay.xj, lay.hb
+    npair, nx, nh = iu.size, xi.size, hb.size
+    dist = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
+                      np.where(inst.allowed.T, inst.dist.T, np.inf))
+    closed = lay.closed
+    oy, oY, oX, oh, oe, nv = lay.oy, lay.oY, lay.oX, lay.oh, lay.oe, lay.nv
+
+    c = np.zeros(nv)
+    c[oy:oY] = inst.beam_score[B]
+    c[oY:oX] = inst.spread[np.ix_(B, B)][iu, ju]
+    c[oX:oh] = dist[np.ix_(B, B)][xi, xj]
+    c[oh:oe] = dist[home, B[hb]]
+
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    r = 0
+
+    def add(row: np.ndarray, col: np.ndarray, val: float | np.ndarray) -> None:
+        rows.append(row)
+        cols.append(col)
+        vals.append(np.broadcast_to(np.asarray(val, dtype=float), row.shape))
+
+    # inequalities (<= b_ub)
+    p = np.arange(npair)
+    add(r + p, oY + p, 1.0)
+    add(r + p, oy + iu, -1.0)  # Y_ij - y_i <= 0
+    r += npair
+    add(r + p, oY + p, 1.0)
+    add(r + p, oy + ju, -1.0)  # Y_ij - y_j <= 0
+    r += npair
+    add(r + p, oY + p, -1.0)
+    add(r + p, oy + iu, 1.0)
+    add(r + p, oy + ju, 1.0)  # y_i + y_j - Y_ij <= 1
+    b_ub = [np.zeros(2 * npair), np.ones(npair)]
+    r += npair
+    q = np.arange(nx)
+    pair_of_x = lay.pair_of_x
+    add(r + q, oX + q, 1.0)
+    add(r + q, oY + pair_of_x, -1.0)  # X_ij - Y_ij <= 0
+    r += nx
+    k = np.arange(nh)
+    add(r + k, oh + k, 1.0)
+    add(r + k, oy + hb, -1.0)  # h_i - y_i <= 0
+    r += nh
+    b_ub += [np.zeros(nx + nh)]
+    if not closed:
+        k = np.arange(n)
+        add(r + k, oe + k, 1.0)
+        add(r + k, oy + k, -1.0)  # e_i - y_i <= 0
+        r += n
+        b_ub += [np.zeros(n)]
+    A_ub = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(r, nv))
+    b_ub_v = np.concatenate(b_ub)
+
+    rows, cols, vals = [], [], []
+    r = 0
+    add(np.zeros(n, dtype=np.int64), oy + np.arange(n), 1.0)  # sum y = N
+    r += 1
+    add(r + iu, oY + p, 1.0)
+    add(r + ju, oY + p, 1.0)
+    add(r + np.arange(n), oy + np.arange(n), -(N - 1.0))  # sum_j Y_ij - (N - 1) y_i = 0
+    r += n
+    add(r + xi, oX + q, 1.0)
+    add(r + xj, oX + q, 1.0)
+    add(r + hb, oh + np.arange(nh), 1.0)
+    add(r + np.arange(n), oy + np.arange(n), -2.0)  # degree: sum X + h - 2 y (+ e) = 0
+    if not closed:
+        add(r + np.arange(n), oe + np.arange(n), 1.0)
+    r += n
+    add(np.full(nh, r), oh + np.arange(nh), 1.0)  # home's degree
+    r += 1
+    b_eq = [float(N), *np.zeros(2 * n), 2.0 if closed else 1.0]
+    if not closed:
+        add(np.full(n, r), oe + np.arange(n), 1.0)  # one beam ends the path
+        r += 1
+        b_eq.append(1.0)
+    A_eq = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(r, nv))
+    return c, A_ub, b_ub_v, A_eq, np.asarray(b_eq)
+
+
+def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
+               ) -> tuple[float, float]:
+    """Weak duality for min c'v over lo <= A v <= hi, 0 <= v <= 1: for any row multipliers
+    ``lam`` (clipped to the signs the rows allow: <= 0 where lo = -inf, >= 0 where hi = +inf),
+
+        c'v = (c - A' lam)'v + lam'(A v) >= sum_k min(0, (c - A' lam)_k) + sum_r min(lam_r lo_r, lam_r hi_r).
+
+    Returns (value, magnitude of the terms, for rounding)."""
+    return _dual_parts(c, A, lo, hi, lam)[:2]
+
+
+def _dual_parts(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
+                ) -> tuple[float, float, np.ndarray]:
+    """:func:`dual_value`'s (value, magnitude) and the reduced costs c - A' lam behind them."""
+    lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
+    lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
+    with np.errstate(invalid="ignore"):
+        row = np.minimum(np.where(lam != 0, lam * lo, 0.0), np.where(lam != 0, lam * hi, 0.0))
+    red = c - A.T @ lam
+    value = float(row.sum()) + float(np.minimum(red, 0.0).sum())
+    magnitude = float(np.abs(lam).sum() + np.abs(c).sum())
+    return value, magnitude, red
+
+
+def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
+    """The model as (c, A, lo, hi): lo <= A v <= hi."""
+    c, A_ub, b_ub, A_eq, b_eq = _model(inst)
+    A = sp.vstack([A_ub, A_eq]).tocsr()
+    return c, A, np.r_[np.full(b_ub.size, -np.inf), b_eq], np.r_[b_ub, b_eq]
+
+
+def _new_highs():
+    """``highspy.Highs()`` without its banner: highspy 1.16 prints two lines to the process's
+    stdout (fd 1, below Python) in the constructor, before ``output_flag`` can be set (HiGHS
+    issues 1702, 2749), once per process: in every worker of a sweep. fd 1 points at
+    /dev/null for the constructor only."""
+    import highspy  # tested: imports before or after OR-Tools alike (highspy 1.16, ortools 9.15)
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            h = highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    return h
+
+
+def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
+    """A HiGHS instance holding the LP: one thread, fixed seed, dual simplex (deterministic, and
+    warm-started from its basis when cut rows are added)."""
+    import highspy
+
+    h = _new_highs()
+    for k, v in (("output_flag", False), ("threads", 1), ("random_seed", 0), ("solver", "simplex"),
+                 ("simplex_strategy", 1)):
+        h.setOptionValue(k, v)
+    csc = A.tocsc()
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = A.shape[1], A.shape[0]
+    lp.col_cost_ = c
+    lp.col_lower_, lp.col_upper_ = np.zeros(A.shape[1]), np.ones(A.shape[1])
+    inf = highspy.kHighsInf
+    lp.row_lower_ = np.where(np.isinf(lo), -inf, lo)
+    lp.row_upper_ = np.where(np.isinf(hi), inf, hi)
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    lp.a_matrix_.start_, lp.a_matrix_.index_ = csc.indptr, csc.indices
+    lp.a_matrix_.value_ = csc.data
+    h.passModel(lp)
+    return h
+
+
+def _triangle_cuts(inst: Instance, v: np.ndarray, limit: int) -> sp.csr_matrix:
+    """The ``limit`` most violated triangle inequalities Y_ij + Y_ik - Y_jk <= y_i (valid: on
+    0/1 points, i and j chosen and i and k chosen mean j and k are chosen), as rows over v."""
+    n = len(inst.beam_nodes)
+    iu, ju = np.triu_indices(n, 1)
+    pid = np.zeros((n, n), dtype=np.int64)
+    pid[iu, ju] = pid[ju, iu] = np.arange(iu.size)
+    y = v[:n]
+    Y = np.zeros((n, n))
+    Y[iu, ju] = v[n:n + iu.size]
+    Y += Y.T
+    viol = Y[:, iu] + Y[:, ju] - Y[iu, ju][None, :] - y[:, None]  # row i, pair (j, k)
+    viol[iu, np.arange(iu.size)] = viol[ju, np.arange(iu.size)] = -1.0  # i must differ from j, k
+    flat = np.argsort(-viol, axis=None, kind="stable")[:limit]
+    i, p = np.unravel_index(flat, viol.shape)
+    keep = viol[i, p] > 1e-6
+    i, p = i[keep], p[keep]
+    j, k = iu[p], ju[p]
+    m = i.size
+    r = np.arange(m)
+    return sp.csr_matrix((np.r_[np.ones(2 * m), -np.ones(2 * m)],
+                          (np.r_[r, r, r, r], np.r_[n + pid[i, j], n + pid[i, k], n + pid[j, k], i])),
+                         shape=(m, v.size))
+
+
+def _without_a_model(inst: Instance, method: str) -> Bound | None:
+    """The answer where no model is built: an infeasible instance, N = 1 (enumerated), or more
+    than ``MAX_BEAMS`` beams (skipped, ``Bound(-inf)``); None where the model is to be solved."""
+    if inst.infeasibility:
+        return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
+    if inst.n_beams == 1:
+        return single_beam_bound(inst)
+    n = len(inst.beam_nodes)
+    if n > MAX_BEAMS:
+        return Bound(-math.inf, method, {"skipped": f"{n} beams > {MAX_BEAMS}"})
+    return None
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The Lagrangian behind a certified bound: its rounded value and the reduced costs
+    c - A' lam of every variable of v (see :class:`_Layout`). For every sequence, with v its
+    0/1 point, objective >= value + sum_k |reduced_k| [v_k differs from the box minimizer
+    (0 where reduced_k > 0, 1 where < 0)]: the basis of :func:`fixings`."""
+
+    value: float
+    reduced: np.ndarray
+    layout: _Layout
+
+
+FIXING_FIELDS = ("beams_out", "beams_in", "pairs_out", "pairs_in", "edges_out", "ends_out")
+
+
+@dataclass(frozen=True)
+class Fixings:
+    """What every sequence of objective <= an incumbent's must satisfy (node ids; pairs and
+    edges as (smaller, larger)). ``edges_out`` holds beam-beam and home-beam edges, either
+    direction; ``ends_out`` the beams that cannot end an open path."""
+
+    beams_out: frozenset[int] = frozenset()
+    beams_in: frozenset[int] = frozenset()
+    pairs_out: frozenset[tuple[int, int]] = frozenset()
+    pairs_in: frozenset[tuple[int, int]] = frozenset()
+    edges_out: frozenset[tuple[int, int]] = frozenset()
+    ends_out: frozenset[int] = frozenset()
+
+    def union(self, other: Fixings) -> Fixings:
+        """Both sets of fixings at once (each is valid on its own, so together too)."""
+        return Fixings(*(getattr(self, k) | getattr(other, k) for k in FIXING_FIELDS))
+
+    def counts(self) -> dict[str, int]:
+        return {k: len(getattr(self, k)) for k in FIXING_FIELDS}
+
+    def admits(self, home: int, sequence: list[int], closed: bool) -> bool:
+        """Whether a sequence satisfies every fixing (an incumbent always should)."""
+        chosen = set(sequence)
+        if chosen & self.beams_out or not self.beams_in <= chosen:
+            return False
+        if any(i in chosen and j in chosen for i, j in self.pairs_out):
+            return False
+        if any(not (i in chosen and j in chosen) for i, j in self.pairs_in):
+            return False
+        path = [home, *sequence, *([home] if closed else [])]
+        edges = {(min(a, b), max(a, b)) for a, b in zip(path[:-1], path[1:], strict=True)}
+        if edges & self.edges_out:
+            return False
+        return closed or not sequence or sequence[-1] not in self.ends_out
+
+
+FIXING_TOLERANCE = 1e-6  # objective units: far above the float error of value and reduced costs
+
+
+def fixings(inst: Instance, cert: Certificate, incumbent: float) -> Fixings:
+    """Reduced-cost fixing: a variable whose reduced cost exceeds incumbent - value (plus a
+    tolerance) cannot leave its box minimizer in any sequence of objective <= incumbent. So an
+    exact search for a better sequence, or a proof that none exists, may drop (or force) it:
+    the incumbent itself always satisfies the fixings."""
+    lay, red = cert.layout, cert.reduced
+    slack = incumbent - cert.value + FIXING_TOLERANCE
+    if not (math.isfinite(slack) and slack > 0):
+        return Fixings()
+    B, home = lay.beams, inst.home
+    n = B.size
+
+    def node_pairs(i: np.ndarray, j: np.ndarray) -> frozenset[tuple[int, int]]:
+        a, b = B[i], B[j]
+        return frozenset(zip(np.minimum(a, b).tolist(), np.maximum(a, b).tolist(), strict=True))
+
+    ry = red[lay.oy:lay.oY]
+    rY = red[lay.oY:lay.oX]
+    rX = red[lay.oX:lay.oh]
+    rh = red[lay.oh:lay.oe]
+    edges = set(node_pairs(lay.xi[rX > slack], lay.xj[rX > slack]))
+    edges |= {(min(home, int(b)), max(home, int(b))) for b in B[lay.hb[rh > slack]]}
+    ends: frozenset[int] = frozenset()
+    if not lay.closed:
+        ends = frozenset(B[red[lay.oe:lay.oe + n] > slack].tolist())
+    return Fixings(beams_out=frozenset(B[ry > slack].tolist()),
+                   beams_in=frozenset(B[-ry > slack].tolist()),
+                   pairs_out=node_pairs(lay.iu[rY > slack], lay.ju[rY > slack]),
+                   pairs_in=node_pairs(lay.iu[-rY > slack], lay.ju[-rY > slack]),
+                   edges_out=frozenset(edges), ends_out=ends)
+
+
+def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
+                  deadline: float | None = None) -> Bound:
+    """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
+    of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
+    default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
+    certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline)[0]
+
+
+def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
+                        deadline: float | None = None) -> tuple[Bound, Certificate | None]:
+    """:func:`pair_lp_bound` and the certificate of its best value (None where no model is
+    built or no solve finished). With a ``deadline``, HiGHS is also told the time left."""
+    early = _without_a_model(inst, "pair-lp")
+    if early is not None:
+        return early, None
+    import highspy
+
+    c, A, lo, hi = _rows(inst)
+    base_rows = A.shape[0]
+    h = _highs(c, A, lo, hi)
+    best, magnitude, lp_obj, rounds, profile = -math.inf, 0.0, math.nan, 0, []
+    reduced = None
+    t0 = time.perf_counter()
+    while True:
+        if deadline is not None:
+            h.setOptionValue("time_limit", max(0.01, deadline - time.perf_counter()))
+        h.run()
+        if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:
+            return Bound(math.inf, "infeasible", {"reason": "pair LP infeasible"}), None
+        sol = h.getSolution()
+        if not sol.dual_valid:
+            break
+        lp_obj = float(h.getInfo().objective_function_value)
+        value, mag, red = _dual_parts(c, A, lo, hi, np.asarray(sol.row_dual))
+        if value > best:
+            best, magnitude, reduced = value, mag, red
+        profile.append((round(time.perf_counter() - t0, 3), round(best, 6)))
+        if rounds >= triangle_rounds or (deadline is not None and time.perf_counter() >= deadline):
+            break
+        cuts = _triangle_cuts(inst, np.asarray(sol.col_value), cuts_per_round)
+        if cuts.shape[0] == 0:
+            break
+        rounds += 1
+        csr = cuts.tocsr()
+        h.addRows(csr.shape[0], np.full(csr.shape[0], -highspy.kHighsInf), np.zeros(csr.shape[0]),
+                  csr.nnz, csr.indptr[:-1], csr.indices, csr.data)
+        A = sp.vstack([A, csr]).tocsr()
+        lo, hi = np.r_[lo, np.full(csr.shape[0], -np.inf)], np.r_[hi, np.zeros(csr.shape[0])]
+    if not math.isfinite(best):
+        return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())}), None
+    detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
+    if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
+        detail["profile"] = profile
+    value = floor_bound(best, magnitude)
+    bound = Bound(value, "pair-lp" if not rounds else "pair-lp+triangles", detail)
+    return bound, Certificate(value, reduced, _layout(inst))
+
+
+def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
+    """The best certified bound a table reports for an instance without running an exact
+    solver: the pair LP or the solver-free bounds of :mod:`ckboo.bounds.solver_free`, whichever is higher.
+
+    A few seconds per 100-node instance, so the value is cached on disk, keyed by the instance's
+    content, this code and HiGHS's version (``cache_dir=None``: no cache)."""
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{_cache_key(inst)}.json"
+        try:
+            d = json.loads(path.read_text())
+            return Bound(float(d["value"]), str(d["method"]), dict(d.get("detail", {})))
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # absent or unreadable: recompute (the write below is atomic)
+    a, b = instance_bound(inst), pair_lp_bound(inst)
+    best = b if b.value > a.value else a
+    if path is not None:
+        write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,
+                                            "detail": best.detail}))
+    return best
+
+
+def _cache_key(inst: Instance) -> str:
+    h = hashlib.sha256(inst.content_hash.encode())
+    h.update(cached_code_version(__name__).encode())  # the bounds' code, wherever it lives
+    h.update(version("highspy").encode())
+    return h.hexdigest()
+
+
+def _svec_index(d: int) -> np.ndarray:
+    """Position of entry (i, j), i <= j, of a d x d matrix in Clarabel's PSD-triangle vector
+    (upper triangle, column by column)."""
+    idx = np.zeros((d, d), dtype=np.int64)
+    k = 0
+    for j in range(d):
+        for i in range(j + 1):
+            idx[i, j] = idx[j, i] = k
+            k += 1
+    return idx
+
+
+def _project_psd_svec(z: np.ndarray, d: int, idx: np.ndarray) -> np.ndarray:
+    """Clip the negative eigenvalues of the matrix behind a PSD-triangle vector (off-diagonal
+    entries carry sqrt 2), so that the multiplier lies in the PSD cone exactly."""
+    iu, ju = np.triu_indices(d)
+    scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))
+    Z = np.zeros((d, d))
+    Z[iu, ju] = z[idx[iu, ju]] * scale
+    Z = Z + np.triu(Z, 1).T
+    w, V = np.linalg.eigh(Z)
+    Zp = (V * np.maximum(w, 0.0)) @ V.T
+    out = np.empty_like(z)
+    out[idx[iu, ju]] = Zp[iu, ju] / scale
+    return out
+
+
+def sdp_bound(inst: Instance, max_iter: int = 200) -> Bound:
+    """The pair LP plus the Shor semidefinite constraint [1 y'; y Y] PSD (diag Y = y), solved by
+    Clarabel and certified like the LP: the conic multipliers are moved into their dual cones
+    (nonnegative parts clipped, the PSD part's negative eigenvalues clipped) and the Lagrangian
+    is minimized over the 0..1 box, so the value is a bound whatever the solver's accuracy.
+    Minutes on a 100-node instance (the PSD block of the KKT system is dense): the exact
+    solver runs it only under long wall limits; the tables' bound is the plain LP."""
+    return sdp_certificate(inst, max_iter)[0]
+
+
+def sdp_certificate(inst: Instance, max_iter: int = 200, time_limit_s: float | None = None
+                    ) -> tuple[Bound, Certificate | None]:
+    """:func:`sdp_bound` and its certificate; ``time_limit_s`` stops Clarabel early (its
+    multipliers at that point still certify a, weaker, bound)."""
+    import clarabel
+
+    early = _without_a_model(inst, "pair-sdp")
+    if early is not None:
+        return early, None
+    n = len(inst.beam_nodes)
+    c, A, lo, hi = _rows(inst)
+    nv = c.size
+    eq = lo == hi
+    d = n + 1
+    idx = _svec_index(d)
+    iu, ju = np.triu_indices(n, 1)
+    # s = b - G v must be the svec of [1 y'; y Y]: the constant at (0, 0), y on the border and
+    # the diagonal, Y_ij (variable n + pair) off the diagonal, off-diagonals times sqrt 2
+    r2 = math.sqrt(2.0)
+    beams = np.arange(n)
+    prow = np.r_[idx[0, beams + 1], idx[beams + 1, beams + 1], idx[iu + 1, ju + 1]]
+    pcol = np.r_[beams, beams, n + np.arange(iu.size)]
+    pval = np.r_[np.full(n, -r2), np.full(n, -1.0), np.full(iu.size, -r2)]
+    npsd = d * (d + 1) // 2
+    G_psd = sp.csr_matrix((pval, (prow, pcol)), shape=(npsd, nv))
+    b_psd = np.zeros(npsd)
+    b_psd[idx[0, 0]] = 1.0
+    eye = sp.identity(nv, format="csr")
+    G = sp.vstack([A[eq], A[~eq], eye, -eye, G_psd]).tocsc()
+    b = np.r_[hi[eq], hi[~eq], np.ones(nv), np.zeros(nv), b_psd]
+    n_zero, n_ineq = int(eq.sum()), int((~eq).sum())
+    n_nonneg = n_ineq + 2 * nv
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = max_iter
+    settings.max_threads = 1
+    if time_limit_s is not None:
+        settings.time_limit = max(0.01, float(time_limit_s))
+    solver = clarabel.DefaultSolver(sp.csc_matrix((nv, nv)), c, G, b,
+                                    [clarabel.ZeroConeT(n_zero), clarabel.NonnegativeConeT(n_nonneg),
+                                     clarabel.PSDTriangleConeT(d)], settings)
+    sol = solver.solve()
+    z = np.asarray(sol.z, dtype=float)
+    if not np.all(np.isfinite(z)):
+        return Bound(-math.inf, "pair-sdp", {"status": str(sol.status)}), None
+    z[n_zero:n_zero + n_ineq] = np.maximum(z[n_zero:n_zero + n_ineq], 0.0)
+    # the box rows' multipliers are dropped: minimizing over the box below is their best choice
+    # (never a lower value than any nonnegative ones), and it leaves the reduced costs whole
+    z[n_zero + n_ineq:n_zero + n_nonneg] = 0.0
+    z[n_zero + n_nonneg:] = _project_psd_svec(z[n_zero + n_nonneg:], d, idx)
+    # q'v >= (q + G'z)'v - b'z for feasible v (z in the dual cone); minimized over the box
+    red = c + G.T @ z
+    value = -float(b @ z) + float(np.minimum(red, 0.0).sum())
+    magnitude = float(np.abs(z).sum() + np.abs(c).sum())
+    bound = Bound(floor_bound(value, magnitude), "pair-sdp",
+                  {"status": str(sol.status), "solver_objective": float(sol.obj_val),
+                   "iterations": int(sol.iterations)})
+    return bound, Certificate(bound.value, red, _layout(inst))
