@@ -5,6 +5,7 @@ them (never typed by hand).
                                           [--exact results/bench/exact600]
                                           [--generalization results/bench/generalization.csv]
                                           [--augment results/bench/dqn_augment.csv]
+                                          [--sizes results/bench/sizes.csv]
 
 Reads ``table1.csv`` and ``run.json`` (command, machine, wall time) of a ``ckboo compare`` output
 folder and replaces the text between ``<!-- headline:begin -->`` and ``<!-- headline:end -->``
@@ -169,6 +170,22 @@ def augment_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def sizes_markdown(df: pd.DataFrame) -> str:
+    """Solve time per solver and size, and the largest peak memory of each size (its solver)."""
+    solvers = list(dict.fromkeys(df["solver"]))
+    lines = ["| nodes | " + " | ".join(solvers) + " | peak memory |", "|---|" + "---|" * (len(solvers) + 1)]
+    for n, g in df.groupby("n_nodes", sort=True):
+        row = g.set_index("solver")
+        cells = []
+        for s in solvers:
+            r = row.loc[s]
+            ok = r["status"] in ("feasible", "optimal")
+            cells.append(f"{r['solve_s']:.3g} s" if ok else str(r["status"]))
+        top = g.loc[g["peak_gb"].idxmax()]
+        lines.append(f"| {n:,} | " + " | ".join(cells) + f" | {top['peak_gb']:.2f} GB ({top['solver']}) |")
+    return "\n".join(lines)
+
+
 def headline_markdown(df: pd.DataFrame) -> str:
     """One row per method: its objective on each patient, then its mean proven gap, treatment
     time against the clinical path and execution time over them."""
@@ -197,6 +214,8 @@ def main() -> None:
     p.add_argument("--exact", type=Path, help="the exact benchmark's ckboo compare folder")
     p.add_argument("--generalization", type=Path, help="scripts/bench_generalization.py's CSV")
     p.add_argument("--augment", type=Path, help="its augmentation CSV (dqn_augment.csv)")
+    p.add_argument("--sizes", type=Path, help="scripts/bench_sizes.py's CSV (into docs/extending.md)")
+    p.add_argument("--extending", type=Path, default=REPO_ROOT / "docs" / "extending.md")
     a = p.parse_args()
     df = pd.read_csv(a.results / "table1.csv")
     info = json.loads((a.results / "run.json").read_text())
@@ -218,7 +237,11 @@ def main() -> None:
         text = replace_block(text, "augment", augment_markdown(pd.read_csv(a.augment)), a.doc)
     write_text_atomic(a.readme, readme)
     write_text_atomic(a.doc, text)
-    print(f"updated {a.readme} and {a.doc}")
+    if a.sizes is not None:
+        ext = replace_block(a.extending.read_text(encoding="utf-8"), "sizes",
+                            sizes_markdown(pd.read_csv(a.sizes)), a.extending)
+        write_text_atomic(a.extending, ext)
+    print(f"updated {a.readme} and {a.doc}" + (f" and {a.extending}" if a.sizes is not None else ""))
 
 
 if __name__ == "__main__":

@@ -373,6 +373,15 @@ def method_mapping(methods: Sequence[str]) -> str:
     return text.strip()
 
 
+def code_source(info: Mapping[str, Any]) -> str:
+    """'commit `abc...`' for a git checkout, 'installed package ckboo 0.1.0' otherwise."""
+    commit = info.get("git", {}).get("commit")
+    if commit:
+        return f"commit `{commit[:12]}`" + (" (uncommitted changes)" if info["git"].get("dirty") else "")
+    version = info.get("package", {}).get("version")
+    return f"installed package ckboo {version}" if version else "code of unknown origin"
+
+
 def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFrame | None,
                  info: Mapping[str, Any], figures: Mapping[str, list[str]]) -> str:
     """Markdown text of the report (written by the caller, atomically)."""
@@ -381,8 +390,7 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
     lim = budgets_text(info.get("budgets", {}))
     L = ["# ckboo reproduction report", "",
          f"Command: `{info['command']}` · seeds {', '.join(map(str, info['seeds']))} · {lim} · "
-         f"commit `{(info['git'].get('commit') or 'unknown')[:12]}`"
-         + (" (uncommitted changes)" if info["git"].get("dirty") else "")
+         + code_source(info)
          + f" · {info['cpu']['model']} ({info['cpu']['logical_cores']} logical cores) · "
            f"total wall time {info['wall_s'].get('total', math.nan):.0f} s. Details: `run.json`.", "",
          "Our patients are phantoms with a pencil-beam dose engine, the paper's are CHUM CT cases "

@@ -1,8 +1,8 @@
 """Train the DQN agent (paper Algorithm 1, sections 4.2-4.3), from demonstrations (DQfD).
 One file, every hyperparameter below.
 
-    python -m ckboo.training.train_dqn --seed 0 --out runs/dqn            # 150 rounds, ~30-50 min
-    python -m ckboo.training.train_dqn --rounds 300 --resume runs/dqn/last.pt --out runs/dqn
+    ckboo train dqn --seed 0 --out runs/dqn            # 150 rounds, ~30-50 min on 2 cores
+    ckboo train dqn --rounds 300 --resume runs/dqn/last.pt --out runs/dqn
 
 (``--resume`` goes on to ``--rounds`` self-play rounds in all, with a fresh replay and without
 demonstrations: neither is stored in the checkpoint.) ``--insert true`` trains on the insertion
@@ -47,7 +47,9 @@ last.pt, train_log.csv, summary.json, training.png.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -86,7 +88,7 @@ class Args:
     minutes: float = 180.0  # wall-clock cap (safety only: a run stopped by it says so)
     out: str = "runs/dqn"
     resume: str = ""
-    # model (dim 64 rather than the paper's 128: 2.2x faster on 2 cores, see the README)
+    # model (dim 64 rather than the paper's 128: 2.2x faster on 2 cores, docs/learned.md)
     dim: int = 64
     heads: int = 4
     layers: int = 2
@@ -452,17 +454,73 @@ def train(a: Args) -> dict:
                          (time.perf_counter() - t0) / 60.0)
 
 
+# The accepted range of each numeric hyperparameter (inclusive; None: unbounded); --help shows them.
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    "seed": (0, 2**31 - 1), "rounds": (0, None), "minutes": (1e-3, None), "dim": (1, None),
+    "heads": (1, None), "layers": (1, None), "ffn": (1, None), "reward_scale": (1e-9, None),
+    "correction": (0, None), "lr": (1e-12, 1.0), "batch": (1, None), "n_step": (1, None),
+    "target_sync": (1, None), "updates_per_round": (0, None), "grad_clip": (1e-12, None),
+    "tau_start": (1e-12, None), "tau_end": (1e-12, None), "n_envs": (1, 64), "replay_rounds": (1, None),
+    "alpha": (0, None), "beta_start": (0, 1), "p_paper": (0, 1), "lattice_fraction": (0, 1),
+    "n_demos": (0, None), "demo_max_stall": (1, None), "demo_batch": (1, None), "margin": (0, None),
+    "margin_weight": (0, None), "pretrain_updates": (0, None), "workers": (1, None),
+    "threads": (1, None), "eval_every_rounds": (1, None), "val_size": (1, 100),
+    "family_val_size": (0, None), "train_seed_base": (0, None),
+}
+
+
+def _comments() -> dict[str, str]:
+    """Each field's comment in the class body above: its --help text."""
+    found = re.findall(r"^    (\w+): [^=]+= [^#\n]+#\s*(.+)$", inspect.getsource(Args), re.M)
+    return dict(found)
+
+
+def _range_text(name: str) -> str:
+    lo, hi = RANGES.get(name, (None, None))
+    if lo is None and hi is None:
+        return ""
+    return f"{lo:g} to {hi:g}" if hi is not None else f">= {lo:g}"
+
+
+def _checked(name: str, kind: type, text: str) -> float | int:
+    try:
+        v = kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"not {what}: {text!r}") from None
+    lo, hi = RANGES.get(name, (None, None))
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise argparse.ArgumentTypeError(f"{v:g} is outside the accepted range {_range_text(name)}")
+    return v
+
+
+def _truth(text: str) -> bool:
+    if text.lower() not in ("1", "true", "yes", "0", "false", "no"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() in ("1", "true", "yes")
+
+
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     p = argparse.ArgumentParser(prog=prog, description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    comments = _comments()
     for k, v in asdict(Args()).items():
         kind = type(v)
+        rng = _range_text(k)
+        what = "; ".join(x for x in (comments.get(k, ""), rng and f"range {rng}", f"default {v!r}") if x)
         if kind is bool:
-            p.add_argument(f"--{k.replace('_', '-')}", type=lambda s: s.lower() in ("1", "true", "yes"),
-                           default=v)
+            p.add_argument(f"--{k.replace('_', '-')}", type=_truth, default=v, metavar="true|false",
+                           help=what)
+        elif kind in (int, float):
+            p.add_argument(f"--{k.replace('_', '-')}", type=lambda t, k=k, kind=kind: _checked(k, kind, t),
+                           default=v, metavar=kind.__name__.upper(), help=what)
         else:
-            p.add_argument(f"--{k.replace('_', '-')}", type=kind, default=v)
+            p.add_argument(f"--{k.replace('_', '-')}", type=kind, default=v, help=what)
     a = Args(**vars(p.parse_args(argv)))
+    if a.dim % a.heads:
+        p.error(f"--dim {a.dim} must be a multiple of --heads {a.heads}")
+    if a.tau_end > a.tau_start:
+        p.error(f"--tau-end {a.tau_end:g} must not exceed --tau-start {a.tau_start:g}")
     s = train(a)
     print(json.dumps({k: s[k] for k in ("best_val_mean", "best_score", "episodes")}, indent=2))
     print(f"validation heuristic {s['validation_baselines']['heuristic']:.4f}, "

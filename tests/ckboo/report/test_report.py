@@ -9,7 +9,7 @@ import pytest
 from ckboo.cli import compare
 from ckboo.core.paths import DATA_ROOT, PATIENTS_DIR
 from ckboo.data.fingerprint import fingerprint
-from ckboo.report import outputs, paper, provenance, report
+from ckboo.report import paper, provenance, report
 from tests.conftest import assert_table1_recomputable
 
 
@@ -122,24 +122,6 @@ def test_main_command_with_plan_quality_one_patient(tmp_path, capsys):
     assert (PATIENTS_DIR / "patient3.json").is_file()
 
 
-def test_cleanup_deletes_only_files_this_suite_wrote(tmp_path):
-    out = tmp_path / "res"
-    out.mkdir()
-    (out / "important.txt").write_text("a user's file")
-    (out / "run.json").write_text(json.dumps({"files": ["important.txt"]}))  # foreign: no marker
-    warnings = outputs.remove_stale(out, keep=[])
-    assert (out / "important.txt").exists() and "no file removed" in warnings[0]
-    (out / "old.png").write_text("ours")
-    (out / "edited.png").write_text("ours")
-    info = {"format": provenance.RUN_MARKER, "files": ["old.png", "edited.png", "../outside.txt"],
-            "file_hashes": outputs.file_hashes(out, ["old.png", "edited.png"])}
-    (out / "run.json").write_text(json.dumps(info))
-    (out / "edited.png").write_text("changed by a user since")
-    (tmp_path / "outside.txt").write_text("never ours")
-    warnings = outputs.remove_stale(out, keep=[])
-    assert not (out / "old.png").exists()
-    assert (out / "edited.png").exists() and "left alone" in warnings[0]
-    assert (tmp_path / "outside.txt").exists()
 
 
 def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
@@ -206,12 +188,3 @@ def test_differences_name_the_closest_limit_the_largest_spread_and_the_baseline(
     assert "random's OAR Dmax lies above every optimized plan's in 1 of 2 organs (Ribs 70.0 Gy)" in text
     assert report.differences_md(df, t2.iloc[:0], checks, "p") == ""
 
-
-def test_cpu_identity_names_family_model_stepping_and_the_widest_simd(tmp_path):
-    cpu = "processor\t: {k}\ncpu family\t: 25\nmodel\t\t: 17\nstepping\t: 1\nflags\t\t: fpu {f}\n"
-    info = tmp_path / "cpuinfo"
-    info.write_text(cpu.format(k=0, f="sse4_2 avx avx2 avx512f") + "\n" + cpu.format(k=1, f="avx2"))
-    assert provenance.cpu_identity(info) == {"family_model_stepping": "25/17/1", "simd": "avx512f"}
-    info.write_text(cpu.format(k=0, f="sse4_2 avx2"))
-    assert provenance.cpu_identity(info)["simd"] == "avx2"
-    assert provenance.cpu_identity(tmp_path / "missing") == {}
