@@ -17,6 +17,7 @@ import hashlib
 import inspect
 import json
 import math
+import resource
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -116,9 +117,16 @@ def execute(job: Job, threads: int | None = None) -> JobOutcome:
     return JobOutcome(sol, elapsed, optimizes=optimizes, peak_rss_mb=_peak_rss_mb())
 
 
-def _peak_rss_mb() -> float:
-    import resource
-
+def _peak_rss_mb(status: Path = Path("/proc/self/status")) -> float:
+    """This process's own peak resident memory. Linux's ``VmHWM`` is that of the current address
+    space; ``ru_maxrss``, the fallback elsewhere, survives ``execve``, so in a freshly spawned
+    worker it reports the parent's resident memory at the spawn whenever that was larger."""
+    try:
+        for line in status.read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 

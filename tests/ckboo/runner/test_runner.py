@@ -289,3 +289,18 @@ def test_a_stored_job_reads_back_its_peak_memory(tmp_path):
     del rec["peak_rss_mb"]  # a record written before the field existed
     store.path(job).write_text(json.dumps(rec))
     assert math.isnan(store.load(job).peak_rss_mb)
+
+
+def test_a_fresh_worker_reports_its_own_peak_memory_not_its_parents(tmp_path):
+    """A worker spawned by a process holding 400 MB measures its own peak, not the parent's."""
+    from ckboo.runner.bench import fresh_process_executor, run_jobs
+    from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
+
+    ballast = bytearray(400 * 2**20)  # the parent's resident memory at the spawn
+    ballast[::4096] = b"x" * len(ballast[::4096])
+    inst = random_instance(4, GeneratorConfig(n_beam_nodes=12, n_beams=4))
+    jobs = make_jobs([LoadedInstance(tmp_path / "i.json", inst)], [SolverSpec("heuristic")], [0])
+    res = run_jobs(jobs, None, executor=fresh_process_executor(1), progress=False)
+    (_, out), = res.pairs()
+    assert 0 < out.peak_rss_mb < 350, out.peak_rss_mb
+    del ballast
