@@ -151,9 +151,7 @@ def _compare_plan(args: argparse.Namespace) -> tuple[list[Path], list[SolverSpec
         sweep = load_sweep(args.config)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
-    paths = (instance_files(",".join(sweep.instances)) if sweep.instances
-             else patient_files(sweep.patients or "all"))
-    return (paths, list(sweep.solvers), sweep.seeds, sweep.fmo and not args.no_fmo,
+    return (sweep.instance_files(), list(sweep.solvers), sweep.seeds, sweep.fmo and not args.no_fmo,
             sweep.wall_cap_s or args.wall_cap)
 
 

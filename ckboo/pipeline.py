@@ -33,10 +33,8 @@ from ckboo.runner.run import (
     LoadedInstance,
     RunResult,
     SolverSpec,
-    instance_files,
     load_all,
     make_jobs,
-    patient_files,
     run,
 )
 from ckboo.runner.store import JobStore, OutputDirError, RunLock, prepare_out_dir
@@ -148,9 +146,7 @@ def run_sweep(sweep: Sweep | str | Path, *, out: str | Path = "results", fmo: bo
     patients, solvers, seeds, fluence setting and wall cap; ``fmo=False`` skips the fluence
     optimization whatever the sweep says."""
     sw = sweep if isinstance(sweep, Sweep) else load_sweep(sweep)
-    paths = (instance_files(",".join(sw.instances)) if sw.instances
-             else patient_files(sw.patients or "all"))
-    return reproduce(paths, sw.solvers, seeds=sw.seeds, out=out,
+    return reproduce(sw.instance_files(), sw.solvers, seeds=sw.seeds, out=out,
                      fmo=sw.fmo and fmo is not False,
                      wall_cap_s=sw.wall_cap_s or options.pop("wall_cap_s", DEFAULT_SAFETY_CAP_S),
                      **options)

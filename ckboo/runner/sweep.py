@@ -30,7 +30,7 @@ from typing import Any
 
 from ckboo.core.registry import UnknownSolverError, make_solver, resolved_parameters
 from ckboo.core.stop import Stop, StopError
-from ckboo.runner.run import SolverSpec
+from ckboo.runner.run import SolverSpec, instance_files, patient_files
 
 TOP_KEYS = {"instances", "patients", "seeds", "fmo", "wall_cap_s", "solvers", "name"}
 SOLVER_KEYS = {"name", "label", "params", "stops"}
@@ -49,6 +49,12 @@ class Sweep:
     seeds: tuple[int, ...]
     fmo: bool
     wall_cap_s: float | None
+
+    def instance_files(self) -> list[Path]:
+        """The instance files the sweep names: its files and folders, else its patients."""
+        if self.instances:
+            return instance_files(",".join(self.instances))
+        return patient_files(self.patients or "all")
 
 
 def load_sweep(path: str | Path) -> Sweep:
