@@ -68,31 +68,25 @@ def git_state(out_dir: Path | None = None) -> dict[str, Any]:
         return {"commit": None, "dirty": None}
 
 
-def _installed(name: str) -> bool:
+def _version(name: str) -> str | None:
+    """The installed version of a distribution, or None where it is not installed."""
     try:
-        metadata.version(name)
+        return metadata.version(name)
     except metadata.PackageNotFoundError:
-        return False
-    return True
+        return None
 
 
 def run_info(*, command: str, seeds: Sequence[int], budgets: Mapping[str, Mapping[str, Any]],
              fmo: bool, wall_s: Mapping[str, float], files: Sequence[str], exit_code: int,
              out_dir: Path | None = None, execution: Mapping[str, Any] | None = None
              ) -> dict[str, Any]:
-    versions = {"python": platform.python_version()}
-    for pkg in PACKAGES:
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
+    versions = {"python": platform.python_version(), **{pkg: _version(pkg) for pkg in PACKAGES}}
     git = git_state(out_dir)
-    version = metadata.version("ckboo") if _installed("ckboo") else None
     return {"format": RUN_MARKER, "command": command,
             "seeds": list(seeds), "budgets": {k: dict(v) for k, v in budgets.items()},
             "execution": dict(execution or {}), "fmo": fmo, "git": git,
             "package": {"source": "git checkout" if git["commit"] else "installed package",
-                        "version": version},
+                        "version": _version("ckboo")},
             "versions": versions,
             "cpu": {"model": cpu_model(), **cpu_identity(), "logical_cores": os.cpu_count(),
                     "platform": platform.platform()},
