@@ -20,7 +20,7 @@ import ast
 import hashlib
 import importlib.util
 from collections.abc import Iterable, Mapping
-from functools import cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 PROJECT_PACKAGES = ("ckboo", "solvers")
@@ -96,7 +96,20 @@ class _Strip(ast.NodeTransformer):
 def statement_hashes(source: str, filename: str = "<source>") -> list[str]:
     """sha256 of each top-level statement of ``source`` once imports and docstrings are gone
     (the module docstring and ``__all__`` too)."""
+    return list(_parsed(source, filename, "", False)[1])
+
+
+@lru_cache(maxsize=1024)
+def _parsed(source: str, filename: str, module: str, is_package: bool
+            ) -> tuple[frozenset[str], tuple[str, ...]]:
+    """(the names ``source``'s imports could make modules of, its statement hashes), from one
+    parse, kept per content: every solver's key reads the same core modules."""
     tree = ast.parse(source, filename)
+    imports = frozenset(imported_modules(tree, module, is_package)) if module else frozenset()
+    return imports, tuple(_hashes(tree))
+
+
+def _hashes(tree: ast.Module) -> list[str]:
     body = tree.body
     if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
             and isinstance(body[0].value.value, str):
@@ -133,8 +146,8 @@ def closure(roots: Iterable[str], dirs: Mapping[str, Path] | None = None) -> dic
                 found[parent] = init
         if f.name == "__init__.py" and name not in roots:
             continue  # a package imported for its submodules: read, not followed
-        tree = ast.parse(f.read_text(encoding="utf-8"), str(f))
-        todo += sorted(imported_modules(tree, name, f.name == "__init__.py") - set(found))
+        imports, _ = _parsed(f.read_text(encoding="utf-8"), str(f), name, f.name == "__init__.py")
+        todo += sorted(imports - set(found))
     return {n: f for n, f in found.items() if n not in NOT_RESULT_CODE}
 
 
@@ -143,9 +156,11 @@ def code_version(*roots: str, dirs: Mapping[str, Path] | None = None,
     """sha256 over the statements of everything ``roots`` run with (:func:`closure`), as a
     sorted multiset: independent of file names and places. ``extra_files``: code outside the
     project packages (a plugin's module) that belongs to the same result."""
-    files = [*closure(roots, dirs).values(), *extra_files]
-    hashes = sorted(h for f in dict.fromkeys(files)
-                    for h in statement_hashes(Path(f).read_text(encoding="utf-8"), str(f)))
+    named = {f: (name, f.name == "__init__.py") for name, f in closure(roots, dirs).items()}
+    for f in extra_files:
+        named.setdefault(Path(f), ("", False))
+    hashes = sorted(h for f, (name, is_package) in named.items()
+                    for h in _parsed(f.read_text(encoding="utf-8"), str(f), name, is_package)[1])
     return hashlib.sha256("\n".join(hashes).encode()).hexdigest()
 
 
