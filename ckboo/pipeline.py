@@ -35,7 +35,7 @@ from ckboo.runner.run import (
     SolverSpec,
     load_all,
     make_jobs,
-    run,
+    run_jobs,
 )
 from ckboo.runner.store import JobStore, OutputDirError, RunLock, prepare_out_dir
 from ckboo.runner.sweep import Sweep, load_sweep
@@ -157,11 +157,7 @@ def _solve(items: list[LoadedInstance], specs: list[SolverSpec], seeds: tuple[in
            wall_cap_s: float, progress: bool) -> tuple[RunResult, Any, list]:
     jobs = make_jobs(items, specs, seeds, wall_cap_s=wall_cap_s)
     executor = make_executor(workers, scheduler, safety_cap_s=wall_cap_s, threads=threads)
-    try:
-        return run(jobs, executor, store=store, progress=progress), executor, jobs
-    finally:
-        if hasattr(executor, "close"):
-            executor.close()
+    return run_jobs(jobs, store, executor=executor, progress=progress), executor, jobs
 
 
 def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...], out: Path, *,

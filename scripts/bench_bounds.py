@@ -38,8 +38,13 @@ from ckboo.core.instance import load_instance  # noqa: E402
 from ckboo.core.paths import INSTANCES_DIR  # noqa: E402
 from ckboo.core.stop import Stop  # noqa: E402
 from ckboo.report.figures import save_figure  # noqa: E402
-from ckboo.runner.bench import chosen_groups, merge_groups, run_jobs  # noqa: E402
-from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs  # noqa: E402
+from ckboo.runner.bench import chosen_groups, merge_groups  # noqa: E402
+from ckboo.runner.run import (  # noqa: E402
+    LoadedInstance,
+    SolverSpec,
+    make_jobs,
+    run_jobs,  # noqa: E402
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

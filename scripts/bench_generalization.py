@@ -72,8 +72,8 @@ from ckboo.data.fingerprint import (
     table1_best_known,
 )
 from ckboo.report.figures import method_color, plt, save_figure
-from ckboo.runner.bench import chosen_groups, merge_groups, run_jobs
-from ckboo.runner.run import LoadedInstance, SolverSpec, load_all, make_jobs
+from ckboo.runner.bench import chosen_groups, merge_groups
+from ckboo.runner.run import LoadedInstance, SolverSpec, load_all, make_jobs, run_jobs
 from solvers.dqn import DEFAULT_CHECKPOINT, INFERENCE_THREADS, DqnGreedy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to

@@ -26,8 +26,8 @@ from ckboo.core.atomic import write_text_atomic
 from ckboo.core.stop import Stop
 from ckboo.data.generator import GeneratorConfig, random_instance
 from ckboo.report.figures import method_color, plt, save_figure
-from ckboo.runner.bench import fresh_process_executor, median_time_by_size, run_jobs, time_exponent
-from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
+from ckboo.runner.bench import fresh_process_executor, median_time_by_size, time_exponent
+from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs, run_jobs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

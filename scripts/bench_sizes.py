@@ -20,8 +20,8 @@ from pathlib import Path
 import pandas as pd
 
 from ckboo.data.generator import GeneratorConfig, random_instance
-from ckboo.runner.bench import fresh_process_executor, run_jobs, write_csv
-from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
+from ckboo.runner.bench import fresh_process_executor, merge_groups
+from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs, run_jobs
 from ckboo.runner.store import JobStore
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['n_nodes']:5d} {r['solver']:12s} {r['status']:10s} {r['solve_s']:7.2f} s "
               f"{r['peak_gb']:5.2f} GB")
     df = pd.DataFrame(rows)
-    write_csv(df, a.out, float_format="%.17g")
+    merge_groups(a.out, df, "n_nodes", "%.17g", keep_others=False)  # every size: the whole file
     ok = df["status"].isin(["feasible", "optimal"]).all()
     peak = float(df["peak_gb"].max())
     print(f"every solver answered at every size: {ok}; peak memory {peak:.2f} GB "

@@ -38,8 +38,7 @@ from ckboo.core.instance import Instance
 from ckboo.core.paths import INSTANCES_DIR
 from ckboo.core.stop import Stop
 from ckboo.data.fingerprint import current_rows, reevaluates
-from ckboo.runner.bench import run_jobs
-from ckboo.runner.run import SolverSpec, load_all, make_jobs
+from ckboo.runner.run import SolverSpec, load_all, make_jobs, run_jobs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"

@@ -1,5 +1,6 @@
-"""What every benchmark script shares: its jobs through the one runner into a job store of its
-own (a rerun computes only what changed), and its CSV written atomically, whole or by groups.
+"""What every benchmark script shares beside the runner's :func:`~ckboo.runner.run.run_jobs`
+(its jobs into a job store of its own, so a rerun computes only what changed): a fresh process
+per job, and its CSV written atomically, whole or by groups.
 
 A patient's plans are minutes each (Clarabel) to rerun; when one patient changes, rerunning the
 others only to rewrite the same file would cost the most and tell nothing new. So a benchmark
@@ -10,32 +11,13 @@ holds timings).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ckboo.core.atomic import write_text_atomic
-from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, ProcessExecutor, make_executor
-from ckboo.runner.jobs import Job
-from ckboo.runner.run import RunResult, run
-from ckboo.runner.store import JobStore
-
-
-def run_jobs(jobs: Sequence[Job], store_dir: Path | None, *, workers: int = 1,
-             threads: int | None = None, executor: Any = None, desc: str = "bench",
-             progress: bool = True) -> RunResult:
-    """``jobs`` on ``executor`` (default: ``workers`` local processes, ``threads`` each), each
-    stored in the job store at ``store_dir`` as it finishes (None: no store)."""
-    executor = executor or make_executor(workers, threads=threads)
-    store = JobStore(store_dir) if store_dir is not None else None
-    try:
-        return run(jobs, executor, store=store, progress=progress, desc=desc)
-    finally:
-        if hasattr(executor, "close"):
-            executor.close()
+from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, ProcessExecutor
 
 
 def fresh_process_executor(workers: int = 1, threads: int | None = 1,
@@ -43,11 +25,6 @@ def fresh_process_executor(workers: int = 1, threads: int | None = 1,
     """Each job in a process of its own: its time starts cold and its peak memory is its own."""
     return ProcessExecutor(workers, threads=threads, safety_cap_s=safety_cap_s,
                            fresh_process_per_job=True)
-
-
-def write_csv(df: pd.DataFrame, path: Path, float_format: str = "%.6g") -> Path:
-    """The whole table, atomically (a reader never sees half a CSV)."""
-    return write_text_atomic(path, df.to_csv(index=False, float_format=float_format))
 
 
 def merge_groups(path: Path, new: pd.DataFrame, key: str, float_format: str,

@@ -22,7 +22,7 @@ from ckboo.core.paths import PATIENTS_DIR
 from ckboo.core.registry import make_solver, solver_class, solver_names
 from ckboo.core.solution import Solution
 from ckboo.core.stop import Stop
-from ckboo.runner.executors import SerialExecutor
+from ckboo.runner.executors import SerialExecutor, make_executor
 from ckboo.runner.jobs import Job, JobOutcome
 from ckboo.runner.store import JobStore
 
@@ -214,6 +214,22 @@ def run(jobs: Sequence[Job], executor: Any = None, *, store: JobStore | None = N
     finally:
         bar.close()
     return res
+
+
+def run_jobs(jobs: Sequence[Job], store: JobStore | str | Path | None, *, workers: int = 1,
+             threads: int | None = None, executor: Any = None, desc: str = "solving",
+             progress: bool = True) -> RunResult:
+    """:func:`run` on ``executor`` (default: ``workers`` local processes, ``threads`` each),
+    closed afterwards, each job stored in ``store`` (a job store or its folder; None: no store)
+    as it finishes."""
+    executor = executor or make_executor(workers, threads=threads)
+    if store is not None and not isinstance(store, JobStore):
+        store = JobStore(store)
+    try:
+        return run(jobs, executor, store=store, progress=progress, desc=desc)
+    finally:
+        if hasattr(executor, "close"):
+            executor.close()
 
 
 class Interrupted(KeyboardInterrupt):

@@ -293,8 +293,8 @@ def test_a_stored_job_reads_back_its_peak_memory(tmp_path):
 
 def test_a_fresh_worker_reports_its_own_peak_memory_not_its_parents(tmp_path):
     """A worker spawned by a process holding 400 MB measures its own peak, not the parent's."""
-    from ckboo.runner.bench import fresh_process_executor, run_jobs
-    from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs
+    from ckboo.runner.bench import fresh_process_executor
+    from ckboo.runner.run import LoadedInstance, SolverSpec, make_jobs, run_jobs
 
     ballast = bytearray(400 * 2**20)  # the parent's resident memory at the spawn
     ballast[::4096] = b"x" * len(ballast[::4096])
