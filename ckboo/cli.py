@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from ckboo.core.instance import save_instance
@@ -29,7 +30,7 @@ from ckboo.core.stop import Stop
 from ckboo.core.validation import MAX_NODES
 from ckboo.data.family import FAMILY_SIZE, GENERALIZATION_DIR, write_generalization_suite
 from ckboo.data.generator import MODES, SET_SIZE, GeneratorConfig, write_set
-from ckboo.pipeline import Interrupted, OutputDirError, Reproduction, reproduce
+from ckboo.pipeline import Interrupted, OutputDirError, Reproduction, reproduce, run_sweep
 from ckboo.planning.dicom_export import export_plan, sequence_from_results
 from ckboo.planning.fmo import FluenceOptimizer
 from ckboo.planning.patients import PATIENTS, load_patient, patient_instance
@@ -140,19 +141,18 @@ def solver_specs(args: argparse.Namespace) -> list[SolverSpec]:
     return specs
 
 
-def _compare_plan(args: argparse.Namespace) -> tuple[list[Path], list[SolverSpec], tuple[int, ...],
-                                                     bool, float]:
-    """(instance files, solver specs, seeds, fmo, wall cap) from the command line or its sweep."""
-    if args.config is None:
-        paths = (instance_files(args.instances) if args.instances
-                 else patient_files(args.patients or "all"))
-        return paths, solver_specs(args), (args.seed,), not args.no_fmo, args.wall_cap
-    try:
-        sweep = load_sweep(args.config)
-    except SweepError as exc:
-        raise UsageError(str(exc)) from None
-    return (sweep.instance_files(), list(sweep.solvers), sweep.seeds, sweep.fmo and not args.no_fmo,
-            sweep.wall_cap_s or args.wall_cap)
+def _compare_plan(args: argparse.Namespace) -> Callable[..., Reproduction]:
+    """The run the command line asks for: its sweep through :func:`run_sweep` (which finds the
+    sweep's files before any work), or its instances and solvers through :func:`reproduce`."""
+    if args.config is not None:
+        try:
+            sweep = load_sweep(args.config)
+        except SweepError as exc:
+            raise UsageError(str(exc)) from None
+        return partial(run_sweep, sweep)
+    paths = (instance_files(args.instances) if args.instances
+             else patient_files(args.patients or "all"))
+    return partial(reproduce, paths, solver_specs(args), seeds=(args.seed,))
 
 
 def compare(argv: list[str], prog: str = "ckboo compare") -> int:
@@ -163,16 +163,17 @@ def compare(argv: list[str], prog: str = "ckboo compare") -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         check_compare_args(args)
-        paths, specs, seeds, fmo, wall_cap = _compare_plan(args)
+        plan = _compare_plan(args)
     except (UsageError, SelectionError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
     command = " ".join(["python compare.py" if prog == "compare.py" else prog, *argv])
     try:
-        res = reproduce(paths, specs, seeds=seeds, out=args.out, fmo=fmo, workers=args.workers,
-                        scheduler=args.scheduler, threads=args.threads, wall_cap_s=wall_cap,
-                        fresh=args.fresh, progress=not args.no_progress, command=command)
-    except (OutputDirError, OSError) as exc:  # an unusable --out, an unreachable scheduler
+        res = plan(out=args.out, fmo=not args.no_fmo, workers=args.workers, scheduler=args.scheduler,
+                   threads=args.threads, wall_cap_s=args.wall_cap, fresh=args.fresh,
+                   progress=not args.no_progress, command=command)
+    except (OutputDirError, OSError, SelectionError) as exc:  # an unusable --out, an unreachable
+        # scheduler, a sweep naming a file that is not there
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
     except Interrupted as exc:

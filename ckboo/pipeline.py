@@ -140,16 +140,14 @@ def reproduce(instances: Sequence[str | Path], solvers: Sequence[SolverSpec], *,
         lock.release()
 
 
-def run_sweep(sweep: Sweep | str | Path, *, out: str | Path = "results", fmo: bool | None = None,
-              **options: Any) -> Reproduction:
+def run_sweep(sweep: Sweep | str | Path, *, out: str | Path = "results", fmo: bool = True,
+              wall_cap_s: float = DEFAULT_SAFETY_CAP_S, **options: Any) -> Reproduction:
     """A sweep file (or a loaded :class:`Sweep`) through :func:`reproduce`: its instances or
     patients, solvers, seeds, fluence setting and wall cap; ``fmo=False`` skips the fluence
-    optimization whatever the sweep says."""
+    optimization whatever the sweep says, ``wall_cap_s`` is the cap where it names none."""
     sw = sweep if isinstance(sweep, Sweep) else load_sweep(sweep)
-    return reproduce(sw.instance_files(), sw.solvers, seeds=sw.seeds, out=out,
-                     fmo=sw.fmo and fmo is not False,
-                     wall_cap_s=sw.wall_cap_s or options.pop("wall_cap_s", DEFAULT_SAFETY_CAP_S),
-                     **options)
+    return reproduce(sw.instance_files(), sw.solvers, seeds=sw.seeds, out=out, fmo=sw.fmo and fmo,
+                     wall_cap_s=sw.wall_cap_s or wall_cap_s, **options)
 
 
 def _solve(items: list[LoadedInstance], specs: list[SolverSpec], seeds: tuple[int, ...],
