@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, smoothed_density
+from ckboo.planning.dose_engine import BeamGeometry, BeamModel, DensityGrid, beam_dose, local_density
 from ckboo.planning.dvh import oar_metrics, target_metrics
 from ckboo.planning.fmo import FluenceOptimizer
 from ckboo.planning.patients import OARS, PATIENTS, load_patient, shape_field
@@ -35,7 +35,7 @@ def full_resolution_dose(patient, plan, cols) -> tuple[np.ndarray, np.ndarray]:
     centers = ph.voxel_centers()
     points = centers[voxels]
     grid = DensityGrid(ph.density, ph.origin, ph.spacing)
-    local = smoothed_density(grid).ravel()[voxels]
+    local = local_density(grid).ravel()[voxels]
     ptv = centers[ph.masks["Target"].ravel()]
     beam_nodes = [i for i in range(patient.nodes.coords.shape[0]) if i != patient.nodes.home]
     dm = patient.dose

@@ -103,7 +103,13 @@ def write_reference(path: Path) -> None:
 # ---------------------------------------------------------------- ckboo (the project's venv)
 def ckboo_case(field_mm: float, lung: bool) -> tuple[np.ndarray, np.ndarray]:
     # this step runs in the project's venv; the reference step in pyRadPlan's, without ckboo
-    from ckboo.planning.dose_engine import BeamGeometry, DensityGrid, beam_dose, square_beamlets
+    from ckboo.planning.dose_engine import (
+        BeamGeometry,
+        DensityGrid,
+        beam_dose,
+        local_density,
+        square_beamlets,
+    )
 
     spacing = 1.0
     n_lat, n_depth = 160, 300
@@ -118,9 +124,11 @@ def ckboo_case(field_mm: float, lung: bool) -> tuple[np.ndarray, np.ndarray]:
     src = iso + np.array([0.0, 0.0, SAD])
     geom = BeamGeometry(src, iso, square_beamlets(field_mm, 2.5))
 
+    # the density the lateral spread sees, as the patients' dose matrices have it
+    local_grid = DensityGrid(local_density(grid), grid.origin, grid.spacing)
+
     def dose(pts: np.ndarray) -> np.ndarray:
-        local = grid.sample(pts)
-        prim, rows, vals = beam_dose(grid, pts, np.maximum(local, 1e-3), geom)
+        prim, rows, vals = beam_dose(grid, pts, np.maximum(local_grid.sample(pts), 1e-3), geom)
         out = np.asarray(prim.sum(axis=1)).ravel()
         out[rows] += vals
         return out

@@ -14,9 +14,14 @@ of a beamlet covering the iso-plane rectangle [u0, u1] x [v0, v1] is
   published 6 MV d_max) times the primary attenuation mu = 0.0052 / mm.
 - P: the beamlet's lateral profile, a rectangle blurred by a Gaussian (a product of erf
   differences), sigma = sqrt(2.06^2 + (0.0256 d)^2) mm in water (the penumbra widens with
-  depth), growing as rho^-1/2 in low density (lateral electron disequilibrium in lung; down to
-  rho = 0.1), evaluated up to 4 local sigmas beyond the beamlet's edges, so the lung-widened
-  penumbra is not truncated.
+  depth), growing as rho^-1/2 in low density (down to rho = 0.1; rho is the density blurred
+  by 3 mm, :func:`local_density`), evaluated up to 4 local sigmas beyond the beamlet's edges,
+  so the lung-widened penumbra is not truncated.
+- An optional lateral-disequilibrium term (``disequilibrium_lung``, 0 in pb-2: off): in low
+  density a fraction of the primary moves from P into a wide kernel of the whole aperture
+  whose sigma scales as 1 / rho, rho the mean density over the ray's last few cm (the
+  electrons come from upstream). ``scripts/crosscheck_mc.py fit`` searches its constants
+  against a Monte Carlo reference; docs/planning.md says what it does and why it is off.
 - Phantom scatter: two Gaussians of the beam's whole aperture, (w, s) = (0.169, 16.1 mm) and
   (0.090, 40.0 mm), whose weight grows linearly with depth. This is what makes the depth dose
   depend on field size: a small field keeps little of the scatter, so its dose falls faster
@@ -87,6 +92,14 @@ class BeamModel:
     density_exponent: float = 0.5
     primary_cutoff_sigmas: float = 4.0  # beyond a beamlet's edge, in local sigmas
     min_local_density: float = 0.1  # sigma grows as rho^-1/2 down to this density
+    local_density_sigma_mm: float = 3.0  # the density the spread sees: blurred this much
+    # lateral electron disequilibrium: the fraction of the primary that a 0.25 g/cc lung moves
+    # into a wide kernel (linear in 1 - rho, none at rho >= 1) of sigma (this / rho) mm, rho the
+    # mean density over the ray's last disequilibrium_upstream_mm
+    disequilibrium_lung: float = 0.0
+    disequilibrium_sigma_mm: float = 5.0
+    disequilibrium_upstream_mm: float = 20.0  # the density that decides it: the last this many mm
+    disequilibrium_local_weight: float = 0.0  # ... mixed (geometric mean) with the local one
     # * phantom scatter: (weight at 10 cm depth, sigma mm); the weight grows linearly with depth
     scatter: tuple[tuple[float, float], ...] = ((0.169, 16.1), (0.090, 40.0))
     scatter_ref_depth_mm: float = 100.0
@@ -102,6 +115,10 @@ class BeamModel:
     def depth_dose(self, d: np.ndarray) -> np.ndarray:
         """Primary depth factor: build-up times attenuation."""
         return (1.0 - np.exp(-d / self.buildup_mm)) * np.exp(-self.mu_per_mm * d)
+
+    def disequilibrium(self, rho: np.ndarray) -> np.ndarray:
+        """Fraction of the primary moved to the wide kernel at local density rho."""
+        return self.disequilibrium_lung * np.clip((1.0 - rho) / 0.75, 0.0, 1.0)
 
     def scatter_growth(self, d: np.ndarray) -> np.ndarray:
         """Scatter-to-primary ratio per unit kernel weight: linear in depth."""
@@ -253,7 +270,17 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
     near = np.flatnonzero((t > 0) & (u > u0 - reach) & (u < u1 + reach)
                           & (v > v0 - reach) & (v < v1 + reach))
     tn, un, vn = t[near], u[near], v[near]
-    depth = radiological_depth(grid, geom, tn, un, vn, model) if near.size else np.zeros(0)
+    back = model.disequilibrium_upstream_mm if model.disequilibrium_lung > 0 else 0.0
+    if not near.size:
+        depth = upstream = np.zeros(0)
+    elif back > 0:
+        # the same rays, also back_mm towards the source: the density upstream of each point
+        both = radiological_depth(grid, geom, np.r_[tn, tn - back], np.r_[un, un],
+                                  np.r_[vn, vn], model)
+        depth, upstream = both[:near.size], (both[:near.size] - both[near.size:]) / back
+    else:
+        depth = radiological_depth(grid, geom, tn, un, vn, model)
+        upstream = np.ones(near.size)
     iso_scale = sad / tn  # physical mm at distance t -> iso-plane mm
     base = model.n0 * (sad / tn) ** 2 * model.depth_dose(depth)
     # scatter of the whole aperture, shared by its beamlets; the aperture as merged row runs
@@ -264,8 +291,22 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
         for a0, a1, b0, b1 in runs:
             scatter += weight * _rect_profile(un, vn, a0, a1, b0, b1, sig_s)
     wide[near] += scatter * base * model.scatter_growth(depth)
-    # primary, per beamlet, within a few local sigmas of its edges
     rho = np.clip(local_density[near], model.min_local_density, 2.0)
+    # lateral electron disequilibrium in low density: a fraction of the primary leaves the
+    # narrow kernel for a wide one of the whole aperture, whose spread scales as 1 / rho; rho
+    # upstream (the mean over the last few cm of the ray), as the electrons come from there
+    rho_up = np.clip(upstream, model.min_local_density, 2.0)
+    w = model.disequilibrium_local_weight  # the local density's share (geometric mean)
+    rho_up = rho_up ** (1.0 - w) * rho**w
+    lost = model.disequilibrium(rho_up)
+    if np.any(lost > 0):
+        sig_l = model.disequilibrium_sigma_mm / rho_up * iso_scale
+        spread = np.zeros(near.size)
+        for a0, a1, b0, b1 in runs:
+            spread += _rect_profile(un, vn, a0, a1, b0, b1, sig_l)
+        wide[near] += lost * spread * base
+        base = base * (1.0 - lost)
+    # primary, per beamlet, within a few local sigmas of its edges
     sig_w = np.sqrt(model.sigma_water_mm**2 + (model.sigma_depth_per_mm * depth) ** 2)
     sig_p = sig_w * rho ** (-model.density_exponent) * iso_scale
     cut = model.primary_cutoff_sigmas * sig_p
@@ -289,9 +330,11 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
     return primary, keep.astype(np.int32), wide[keep].astype(np.float32)
 
 
-def smoothed_density(grid: DensityGrid, sigma_voxels: float = 1.0) -> np.ndarray:
-    """Local density for the lateral spread: the grid blurred over about one voxel."""
-    return gaussian_filter(grid.density, sigma_voxels, mode="nearest")
+def local_density(grid: DensityGrid, model: BeamModel | None = None) -> np.ndarray:
+    """The density the lateral spread sees: the grid blurred by ``local_density_sigma_mm``."""
+    model = model or BeamModel()
+    return gaussian_filter(grid.density, model.local_density_sigma_mm / grid.spacing,
+                           mode="nearest")
 
 
 @dataclass

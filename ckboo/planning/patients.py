@@ -37,8 +37,8 @@ from ckboo.planning.dose_engine import (
     DensityGrid,
     DoseMatrix,
     beam_dose,
+    local_density,
     project,
-    smoothed_density,
 )
 from ckboo.planning.nodes import NodeSet, Workspace, cyberknife_nodes
 from ckboo.planning.phantom import Phantom, PhantomSpec, build_phantom
@@ -94,15 +94,15 @@ class RowSet:
 
 
 @dataclass
-class PatientData:
+class PatientLayout:
+    """A patient without its dose: phantom, node set, isocentre and the dose-matrix rows."""
+
     name: str
     case: PatientCase
     phantom: Phantom
     nodes: NodeSet
     isocenter: np.ndarray
     scoring: DoseRows  # which voxels the dose-matrix rows are, and the volume of each
-    dose: DoseMatrix
-    build_seconds: float = 0.0
 
     @property
     def voxel_index(self) -> np.ndarray:
@@ -129,6 +129,12 @@ class PatientData:
         has = self.scoring.voxel_row >= 0
         out[has] = np.asarray(row_dose)[self.scoring.voxel_row[has]]
         return out
+
+
+@dataclass
+class PatientData(PatientLayout):
+    dose: DoseMatrix
+    build_seconds: float = 0.0
 
 
 
@@ -203,7 +209,7 @@ def compute_dose(phantom: Phantom, nodes: NodeSet, iso: np.ndarray, voxel_index:
     grid = DensityGrid(phantom.density, phantom.origin, phantom.spacing)
     centers = phantom.voxel_centers()
     points = centers[voxel_index]
-    local = smoothed_density(grid).ravel()[voxel_index]
+    local = local_density(grid, model).ravel()[voxel_index]
     ptv = centers[phantom.masks["Target"].ravel()]
     beam_nodes = [i for i in range(nodes.coords.shape[0]) if i != nodes.home]
     prim_blocks, s_rows, s_vals, s_cols, bl_beam, bl_rects = [], [], [], [], [], []
@@ -232,32 +238,39 @@ def patient_nodes(case: PatientCase, iso: np.ndarray, model: BeamModel | None = 
                             workspace=Workspace(case.spec.body_semi_axes_xz))
 
 
-def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
-                 progress: bool = True, use_cache: bool = True,
-                 case: PatientCase | None = None) -> PatientData:
-    """A patient with its dose matrix, from the cache or computed (and cached). ``case``
-    plans a patient outside :data:`PATIENTS` (tests use small, coarse ones)."""
+def patient_layout(name: str, *, model: BeamModel | None = None,
+                   case: PatientCase | None = None) -> PatientLayout:
+    """A patient's phantom, node set, isocentre and dose-matrix rows, without its dose."""
     if case is None and name not in PATIENTS:
         raise KeyError(f"unknown patient {name!r}; known: {', '.join(PATIENTS)}")
     model = model or BeamModel()
     case = case or PATIENTS[name]
     phantom = build_phantom(case.spec)
     iso = phantom.target_centroid
-    nodes = patient_nodes(case, iso, model)
-    scoring = dose_rows(phantom)
-    voxel_index = scoring.voxel_index
-    path = cache_dir / f"{name}-{_cache_key(case, model, nodes)}.npz"
+    return PatientLayout(name, case, phantom, patient_nodes(case, iso, model), iso,
+                         dose_rows(phantom))
+
+
+def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
+                 progress: bool = True, use_cache: bool = True,
+                 case: PatientCase | None = None) -> PatientData:
+    """A patient with its dose matrix, from the cache or computed (and cached). ``case``
+    plans a patient outside :data:`PATIENTS` (tests use small, coarse ones)."""
+    model = model or BeamModel()
+    lay = patient_layout(name, model=model, case=case)
+    voxel_index = lay.scoring.voxel_index
+    path = cache_dir / f"{name}-{_cache_key(lay.case, model, lay.nodes)}.npz"
     t0 = time.perf_counter()
     if use_cache and path.exists():
         dm, vi = _load_dose(path)
         if not np.array_equal(vi, voxel_index):
             raise ValueError(f"{path}: cached dose matrix does not match the phantom; delete it")
     else:
-        dm = compute_dose(phantom, nodes, iso, voxel_index, model, progress)
+        dm = compute_dose(lay.phantom, lay.nodes, lay.isocenter, voxel_index, model, progress)
         if use_cache:
             _save_dose(path, dm, voxel_index)
-    return PatientData(name, case, phantom, nodes, iso, scoring, dm,
-                       build_seconds=time.perf_counter() - t0)
+    return PatientData(lay.name, lay.case, lay.phantom, lay.nodes, lay.isocenter, lay.scoring,
+                       dm, build_seconds=time.perf_counter() - t0)
 
 
 def beam_features(patient: PatientData) -> dict[str, np.ndarray]:

@@ -159,3 +159,49 @@ def test_off_axis_scatter_is_low_but_present():
     rel = d / d[0]
     assert 0.005 < rel[1] < 0.06  # 3 cm outside the field edge
     assert 0.0005 < rel[3] < rel[2] < rel[1]  # 8 cm outside: a few tenths of a percent
+
+
+LUNG_SLAB = [(30.0, 130.0, 0.25)]
+DISEQUILIBRIUM = {"disequilibrium_lung": 0.25, "disequilibrium_sigma_mm": 5.0,
+                  "disequilibrium_upstream_mm": 15.0}
+
+
+def _plane_dose(grid, field_mm, depth, xs, model):
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    pts = np.stack([X.ravel(), Y.ravel(), np.full(X.size, -depth)], axis=1)
+    geom = BeamGeometry(np.array([0.0, 0.0, 800.0]), np.zeros(3), square_beamlets(field_mm, 5.0))
+    prim, rows, vals = beam_dose(grid, pts, grid.sample(pts), geom, model)
+    d = np.asarray(prim.sum(axis=1)).ravel()
+    d[rows] += vals
+    return d.reshape(X.shape)
+
+
+def test_disequilibrium_leaves_water_alone():
+    depths = np.array([30.0, 80.0, 150.0])
+    plain = axis_dose(slab_grid([]), 800.0, depths, 20.0, model=BeamModel())
+    with_it = axis_dose(slab_grid([]), 800.0, depths, 20.0, model=BeamModel(**DISEQUILIBRIUM))
+    assert np.allclose(with_it, plain, rtol=1e-3)
+
+
+def test_disequilibrium_lowers_a_small_field_in_lung_more_than_a_large_one():
+    grid = slab_grid(LUNG_SLAB)
+    ratio = {}
+    for field in (20.0, 50.0):
+        plain = axis_dose(grid, 800.0, np.array([80.0]), field, model=BeamModel())
+        with_it = axis_dose(grid, 800.0, np.array([80.0]), field,
+                            model=BeamModel(**DISEQUILIBRIUM))
+        ratio[field] = with_it[0] / plain[0]
+    assert ratio[20.0] < ratio[50.0] < 1.0
+    assert ratio[20.0] < 0.9
+
+
+def test_disequilibrium_moves_dose_sideways_and_keeps_it():
+    """The primary it takes from the narrow kernel lands in the wide one: the dose integrated
+    over a plane in the lung stays, while the axis loses."""
+    grid = slab_grid(LUNG_SLAB)
+    xs = np.arange(-90.0, 90.1, 3.0)
+    plain = _plane_dose(grid, 20.0, 80.0, xs, BeamModel())
+    with_it = _plane_dose(grid, 20.0, 80.0, xs, BeamModel(**DISEQUILIBRIUM))
+    assert with_it.sum() == pytest.approx(plain.sum(), rel=0.01)
+    mid = xs.size // 2
+    assert with_it[mid, mid] < 0.9 * plain[mid, mid]

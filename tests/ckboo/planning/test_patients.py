@@ -13,9 +13,9 @@ from ckboo.planning.dose_engine import (
     BeamModel,
     DensityGrid,
     beam_dose,
+    local_density,
     project,
     radiological_depth,
-    smoothed_density,
 )
 from ckboo.planning.patients import (
     BEAMLET_MM,
@@ -147,7 +147,7 @@ def test_single_beam_dose_in_a_patient(phantoms):
     grid = DensityGrid(ph.density, ph.origin, ph.spacing)
     body = np.flatnonzero((ph.masks["Body"] & ph.in_scan()).ravel())
     pts = ph.voxel_centers()[body]
-    local = smoothed_density(grid).ravel()[body]
+    local = local_density(grid).ravel()[body]
     src = iso + 800.0 * np.array([0.6, 0.0, 0.8])
     rects = shape_field(ph.voxel_centers()[ph.masks["Target"].ravel()], src, iso, ph.spacing)
     prim, rows, vals = beam_dose(grid, pts, local, BeamGeometry(src, iso, rects), BeamModel())
