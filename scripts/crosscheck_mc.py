@@ -423,11 +423,8 @@ def binned(depth: np.ndarray, per_run: np.ndarray, lo: float, hi: float
 
 
 def penumbra(x: np.ndarray, prof: np.ndarray) -> float:
-    """80-20 % width of a folded profile (x >= 0, ascending), normalized to its mean over the
-    inner 40 % of its half width (where it first falls below half its maximum): a mean, not
-    the axis voxel alone, which is the noisiest point of a Monte Carlo profile."""
-    half = x[int(np.argmax(prof < 0.5 * prof.max()))]
-    p = prof / prof[x <= 0.4 * half].mean()
+    """80-20 % width of a folded profile (x >= 0, ascending) normalized to its value on axis."""
+    p = prof / prof[0]
     below80 = int(np.argmax(p < 0.8))
     below20 = int(np.argmax(p < 0.2))
 
@@ -865,9 +862,12 @@ def monte_carlo(quick: bool, patients: list[str], all_nodes: bool, fresh: bool, 
                        "every_node_beam": ALL_NODE_HISTORIES, "patient_seeds": PATIENT_SEEDS}},
         indent=1) + "\n")
     if patients:
-        beams = mc_patient_beams(patients, model, k_cal, all_nodes, fresh, log)
-        write_text_atomic(PATIENT_CSV, pd.DataFrame(beams).to_csv(index=False,
-                                                                  float_format="%.6e"))
+        beams = pd.DataFrame(mc_patient_beams(patients, model, k_cal, all_nodes, fresh, log))
+        if PATIENT_CSV.is_file():  # the other patients' beams stay
+            old = pd.read_csv(PATIENT_CSV)
+            beams = pd.concat([old[~old["patient"].isin(patients)], beams], ignore_index=True)
+            beams = beams.sort_values("patient", kind="stable")
+        write_text_atomic(PATIENT_CSV, beams.to_csv(index=False, float_format="%.6e"))
 
 
 def lung_error(mc: dict[str, SlabCurves], model: BeamModel) -> float:
