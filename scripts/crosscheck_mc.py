@@ -354,7 +354,7 @@ def transport_model(model: BeamModel | None = None) -> BeamModel:
     return replace(model or BeamModel(), leakage_fraction=0.0)
 
 
-def pb2_cube_points(case: SlabCase) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+def engine_cube_points(case: SlabCase) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     """The voxel centres reduce_cube reads (central square, profile bands), as points and
     their cube indices."""
     xb, zb = lateral_bounds(case), depth_bounds()
@@ -371,7 +371,7 @@ def pb2_cube_points(case: SlabCase) -> tuple[np.ndarray, tuple[np.ndarray, ...]]
     return pts, idx
 
 
-def pb2_slab(case: SlabCase, model: BeamModel | None = None) -> SlabCurves:
+def engine_slab(case: SlabCase, model: BeamModel | None = None) -> SlabCurves:
     """The engine (``model``, default the current one) on the case's voxel centres, reduced as
     the Monte Carlo cube is."""
     model = transport_model(model)
@@ -383,7 +383,7 @@ def pb2_slab(case: SlabCase, model: BeamModel | None = None) -> SlabCurves:
     grid = DensityGrid(np.broadcast_to(rho_z, (n_lat, n_lat, z_centres.size)).copy(),
                        np.array([x_centres[0], x_centres[0], z_centres[0]]), spacing)
     local_grid = DensityGrid(local_density(grid, model), grid.origin, spacing)
-    pts, idx = pb2_cube_points(case)
+    pts, idx = engine_cube_points(case)
     src, iso, rects = slab_beam(case)
     prim, rows, vals = beam_dose(grid, pts, np.maximum(local_grid.sample(pts), 1e-3),
                                  BeamGeometry(src, iso, rects), model)
@@ -510,13 +510,13 @@ def commission_rows(mc: dict[str, SlabCurves]) -> list[dict]:
 
 
 def row(case: str, quantity: str, mc: float, mc_sigma: float, ours: float, unit: str,
-        limit: float | None, target: str, *, relative: bool = False) -> dict:
-    """One CSV row. ``ckboo`` holds pb-2 (or, for commissioning rows, the published value);
-    ``difference`` is ckboo - mc (in % of mc when ``relative``)."""
-    diff = 100 * (ours / mc - 1) if relative else ours - mc
+        limit: float | None, target: str) -> dict:
+    """One CSV row. ``ckboo`` holds the engine's value (for commissioning rows, the published
+    one); ``difference`` is ckboo - mc."""
+    diff = ours - mc
     met = "" if limit is None else bool(abs(diff) <= limit)
     return {"case": case, "quantity": quantity, "mc": mc, "mc_sigma": mc_sigma, "ckboo": ours,
-            "difference": diff, "unit": "%" if relative else unit, "target": target, "met": met}
+            "difference": diff, "unit": unit, "target": target, "met": met}
 
 
 # ---------------------------------------------------------------- the slab rows
@@ -530,7 +530,7 @@ def compare_slab(case: SlabCase, mc: SlabCurves, curves: dict,
                  model: BeamModel | None = None) -> list[dict]:
     """The engine (``model``, default the current one) against the Monte Carlo curves of one
     water or slab case."""
-    pb = pb2_slab(case, model)
+    pb = engine_slab(case, model)
     mv, pv = normalized(mc), normalized(pb)
     curves[case.name] = (mc, pb)
     rows = []
@@ -602,7 +602,7 @@ def reference_case() -> SlabCase:
 def calibration(mc: SlabCurves) -> float:
     """cGy per MU per unit Monte Carlo dose: both engines over the same central voxels around
     the reference point, the leakage-free engine giving 1 cGy per MU there (its N0)."""
-    pb = pb2_slab(reference_case())
+    pb = engine_slab(reference_case())
     band = np.abs(mc.depth - REF_DEPTH_MM) <= 3.0 + 1e-9
     return float(pb.central[:, band].mean() / mc.central[:, band].mean())
 
@@ -901,7 +901,7 @@ def fit_water(mc: dict[str, SlabCurves], log) -> BeamModel:
         for case in slab_cases(lung=False):
             _, m, _ = binned(mc[case.name].depth, normalized(mc[case.name]),
                                    COMPARE_FROM_MM, COMPARE_TO_MM)
-            pb_curves = pb2_slab(case, model)
+            pb_curves = engine_slab(case, model)
             pb = binned(pb_curves.depth, normalized(pb_curves), COMPARE_FROM_MM, COMPARE_TO_MM)[1]
             out += list(FIT_MC_WEIGHT * 100 * (pb / m - 1))
         return np.array(out)
