@@ -242,7 +242,6 @@ class SlabCase:
     lung: bool
     histories: int
     profile_depth_mm: float = PROFILE_DEPTH_MM
-    model: SourceModel | None = None  # None: the commissioned one
 
     @property
     def sad_mm(self) -> float:
@@ -451,10 +450,9 @@ def pdd_at(c: SlabCurves, depth_mm: float) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------- commissioning
-def commission_case(field_mm: float, model: SourceModel | None, profile_depth: float = 100.0
-                    ) -> SlabCase:
+def commission_case(field_mm: float, profile_depth: float = 100.0) -> SlabCase:
     return SlabCase(f"commission-{field_mm:g}mm", field_mm, 1000.0, 0.0, False,
-                    COMMISSION_HISTORIES, profile_depth, model)
+                    COMMISSION_HISTORIES, profile_depth)
 
 
 def commission(curves: dict, fresh: bool, log) -> tuple[SourceModel, dict]:
@@ -464,27 +462,27 @@ def commission(curves: dict, fresh: bool, log) -> tuple[SourceModel, dict]:
     pdds = []
     for s in COMMISSION_SCALES:
         m = SourceModel(energy_scale=s)
-        pdds.append(pdd_at(mc_slab(commission_case(100.0, m), m, fresh), 100.0)[0])
+        pdds.append(pdd_at(mc_slab(commission_case(100.0), m, fresh), 100.0)[0])
         log(f"commission: energy scale {s}: PDD(10 cm) 10 x 10 cm {pdds[-1]:.2f} %")
     (s0, s1), (p0, p1) = COMMISSION_SCALES, pdds
     scale = float(s0 + (PUBLISHED_PDD10[100.0] - p0) * (s1 - s0) / (p1 - p0))
     point = SourceModel(energy_scale=round(scale, 4))
-    pen0 = penumbra_of(mc_slab(commission_case(50.0, point), point, fresh))[0]
+    pen0 = penumbra_of(mc_slab(commission_case(50.0), point, fresh))[0]
     # the focal spot adds in quadrature: 80-20 % of a Gaussian is 1.683 sigma; behind a
     # collimator halfway (500 mm), 10 cm deep at 100 cm SSD sees the spot x (1100 - 500) / 500;
     # then one secant step on the blurred machine's own penumbra
     extra = max(PUBLISHED_PENUMBRA_MM**2 - pen0**2, 0.0) ** 0.5
     spot = round(extra / (1.683 * 1.2), 3)
     first = SourceModel(energy_scale=point.energy_scale, focal_spot_mm=spot)
-    pen1 = penumbra_of(mc_slab(commission_case(50.0, first), first, fresh))[0]
+    pen1 = penumbra_of(mc_slab(commission_case(50.0), first, fresh))[0]
     if pen1 > pen0:
         spot = round(spot * extra / (pen1**2 - pen0**2) ** 0.5, 3)
     model = SourceModel(energy_scale=point.energy_scale, focal_spot_mm=spot)
     log(f"commission: energy scale {model.energy_scale}, penumbra {pen0:.2f} mm (point "
         f"source), {pen1:.2f} mm (spot {first.focal_spot_mm} mm); focal spot {spot} mm")
     for field_mm in PUBLISHED_PDD10:
-        curves[commission_case(field_mm, model).name] = mc_slab(commission_case(field_mm, model),
-                                                                model, fresh)
+        case = commission_case(field_mm)
+        curves[case.name] = mc_slab(case, model, fresh)
     return model, {"pdd10_10cm_at_scales": dict(zip(map(str, COMMISSION_SCALES), pdds,
                                                     strict=True)),
                    "penumbra_mm_point_source": pen0,
@@ -496,7 +494,7 @@ def commission_rows(mc: dict[str, SlabCurves]) -> list[dict]:
     SSD (the ``ckboo`` column holds the published value)."""
     rows = []
     for field_mm, published in PUBLISHED_PDD10.items():
-        c = mc[commission_case(field_mm, None).name]
+        c = mc[commission_case(field_mm).name]
         p, ps = pdd_at(c, 100.0)
         rows.append(row(f"commission-{field_mm:g}mm", "PDD(100 mm) at 100 cm SSD: Monte Carlo "
                         "(mc) against published (ckboo)", p, ps, published, "% of d_max",

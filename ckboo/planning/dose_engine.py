@@ -20,8 +20,9 @@ of a beamlet covering the iso-plane rectangle [u0, u1] x [v0, v1] is
 - An optional lateral-disequilibrium term (``disequilibrium_lung``, 0 in pb-2: off): in low
   density a fraction of the primary moves from P into a wide kernel of the whole aperture
   whose sigma scales as 1 / rho, rho the mean density over the ray's last few cm (the
-  electrons come from upstream). ``scripts/crosscheck_mc.py fit`` searches its constants
-  against a Monte Carlo reference; docs/planning.md says what it does and why it is off.
+  electrons come from upstream), optionally mixed with the local one.
+  ``scripts/crosscheck_mc.py fit`` searches its constants against a Monte Carlo reference;
+  docs/planning.md says what it does and why it is off.
 - Phantom scatter: two Gaussians of the beam's whole aperture, (w, s) = (0.169, 16.1 mm) and
   (0.090, 40.0 mm), whose weight grows linearly with depth. This is what makes the depth dose
   depend on field size: a small field keeps little of the scatter, so its dose falls faster
@@ -272,7 +273,8 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
     tn, un, vn = t[near], u[near], v[near]
     back = model.disequilibrium_upstream_mm if model.disequilibrium_lung > 0 else 0.0
     if not near.size:
-        depth = upstream = np.zeros(0)
+        depth = np.zeros(0)
+        back = 0.0
     elif back > 0:
         # the same rays, also back_mm towards the source: the density upstream of each point
         both = radiological_depth(grid, geom, np.r_[tn, tn - back], np.r_[un, un],
@@ -280,7 +282,6 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
         depth, upstream = both[:near.size], (both[:near.size] - both[near.size:]) / back
     else:
         depth = radiological_depth(grid, geom, tn, un, vn, model)
-        upstream = np.ones(near.size)
     iso_scale = sad / tn  # physical mm at distance t -> iso-plane mm
     base = model.n0 * (sad / tn) ** 2 * model.depth_dose(depth)
     # scatter of the whole aperture, shared by its beamlets; the aperture as merged row runs
@@ -294,12 +295,11 @@ def beam_dose(grid: DensityGrid, points: np.ndarray, local_density: np.ndarray,
     rho = np.clip(local_density[near], model.min_local_density, 2.0)
     # lateral electron disequilibrium in low density: a fraction of the primary leaves the
     # narrow kernel for a wide one of the whole aperture, whose spread scales as 1 / rho; rho
-    # upstream (the mean over the last few cm of the ray), as the electrons come from there
-    rho_up = np.clip(upstream, model.min_local_density, 2.0)
-    w = model.disequilibrium_local_weight  # the local density's share (geometric mean)
-    rho_up = rho_up ** (1.0 - w) * rho**w
-    lost = model.disequilibrium(rho_up)
-    if np.any(lost > 0):
+    # mostly upstream (the mean over the ray's last few cm), as the electrons come from there
+    if back > 0:
+        w = model.disequilibrium_local_weight  # the local density's share (geometric mean)
+        rho_up = np.clip(upstream, model.min_local_density, 2.0) ** (1.0 - w) * rho**w
+        lost = model.disequilibrium(rho_up)
         sig_l = model.disequilibrium_sigma_mm / rho_up * iso_scale
         spread = np.zeros(near.size)
         for a0, a1, b0, b1 in runs:
