@@ -23,19 +23,31 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-from ckboo.core.instance import save_instance
-from ckboo.core.paths import PATIENTS_DIR
+from ckboo.core.defaults import DEFAULT_K
+from ckboo.core.instance import load_instance, save_instance
+from ckboo.core.paths import PATIENTS_DIR, safe_component
 from ckboo.core.registry import solver_names, solvers_with_role
 from ckboo.core.stop import Stop
 from ckboo.core.validation import MAX_NODES
 from ckboo.data.family import FAMILY_SIZE, GENERALIZATION_DIR, write_generalization_suite
 from ckboo.data.generator import MODES, SET_SIZE, GeneratorConfig, write_set
-from ckboo.pipeline import Interrupted, OutputDirError, Reproduction, reproduce, run_sweep
+from ckboo.pipeline import (
+    DicomPatient,
+    Interrupted,
+    OutputDirError,
+    Reproduction,
+    reproduce,
+    run_sweep,
+)
+from ckboo.planning.ct_calibration import CalibrationError, CTCalibration
 from ckboo.planning.dicom_export import export_plan, sequence_from_results
+from ckboo.planning.dicom_import import DicomImportError, ImportOptions, import_patient
 from ckboo.planning.fmo import FluenceOptimizer
 from ckboo.planning.patients import PATIENTS, load_patient, patient_instance
-from ckboo.planning.plan_quality import format_table2
-from ckboo.report.tables import format_table1
+from ckboo.planning.plan_quality import format_table2, phantom_source, source_for
+from ckboo.planning.structure_map import StructureMap, StructureMapError
+from ckboo.report.agreement import ReferenceFolderError, check_reference, compare_results
+from ckboo.report.tables import format_table1, write_csv
 from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S
 from ckboo.runner.run import SelectionError, SolverSpec, check_solver_names, instance_files, patient_files
 from ckboo.runner.sweep import SweepError, load_sweep
@@ -62,6 +74,10 @@ def compare_parser(prog: str = "ckboo compare") -> argparse.ArgumentParser:
     src.add_argument("--config", type=Path, metavar="SWEEP.toml",
                      help="a sweep: instances x solvers (parameters, stops) x seeds "
                           "(format: ckboo/runner/sweep.py)")
+    p.add_argument("--dicom", action="append", type=Path, metavar="DIR", default=None,
+                   help="a patient as a DICOM folder (one CT series + RTSTRUCT); repeatable, and "
+                        "beside --patients/--instances (see 'ckboo import-dicom --help')")
+    add_import_options(p)
     p.add_argument("--solvers", metavar="NAME,...",
                    help=f"solvers to run (default: all registered: {', '.join(solver_names())})")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
@@ -80,6 +96,10 @@ def compare_parser(prog: str = "ckboo compare") -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, metavar="T",
                    help="T >= 1 threads per job (CP-SAT workers, torch threads); default: the "
                         "cores divided by --workers. A timing study beside other work needs it set")
+    p.add_argument("--fmo-workers", type=int, default=None, metavar="P",
+                   help="P >= 1 processes for the dose-matrix builds and fluence optimizations "
+                        "(default: the machine's cores; the builds start beside the solving, in "
+                        "the cores --workers leaves)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                    help="send the jobs to this Dask distributed scheduler instead")
     p.add_argument("--wall-cap", type=float, default=DEFAULT_SAFETY_CAP_S, metavar="S",
@@ -91,7 +111,61 @@ def compare_parser(prog: str = "ckboo compare") -> argparse.ArgumentParser:
                    help="skip fluence optimization, Table 2 and the clinical check (treatment "
                         "times then use the time model's default beam-on time)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--check-against", type=Path, default=None, metavar="DIR",
+                   help="after the run, compare every number with DIR's tables (e.g. the "
+                        "committed results/): sequences and objectives exactly, doses within "
+                        "1 Gy, volumes 1 point, ratios and MU 1 %%; writes check_against.csv, "
+                        "exit 1 if any differs (tolerances: ckboo/report/agreement.py)")
     return p
+
+
+def add_import_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("DICOM import (--dicom)")
+    g.add_argument("--rx", type=float, default=None, metavar="GY",
+                   help="prescription dose, Gy (default: the folder's RTPLAN, if it has one)")
+    g.add_argument("--structures", type=Path, default=None, metavar="MAP.toml",
+                   help="structure names -> roles, weights, protocol and limits "
+                        "(format: ckboo/planning/structure_map.py)")
+    g.add_argument("--ct-curve", type=Path, default=None, metavar="CURVE.csv",
+                   help="HU -> density calibration, columns hu,density (default: "
+                        "ckboo/planning/ct_calibration.py)")
+    g.add_argument("--nodes", type=int, default=100, metavar="M",
+                   help="beam nodes in the robot's workspace (default 100)")
+    g.add_argument("--node-phase", type=float, default=0.0, metavar="RAD",
+                   help="rotation of the node lattice about the vertical, radians (default 0)")
+    g.add_argument("--n-beams", type=int, default=25, metavar="N",
+                   help="beams to select (default 25)")
+    g.add_argument("--K", type=float, default=DEFAULT_K, dest="spread_K",
+                   help=f"beam-spread penalty weight (default {DEFAULT_K:g})")
+    g.add_argument("--grid-mm", type=float, default=3.0, metavar="MM",
+                   help="the dose grid's voxel, mm (default 3, the phantoms')")
+
+
+def import_options(args: argparse.Namespace, name: str | None = None
+                   ) -> tuple[ImportOptions, dict[str, str | None]]:
+    """The import options of the command line (a bad structure map or CT curve: UsageError)."""
+    if args.rx is not None and not (math.isfinite(args.rx) and args.rx > 0):
+        raise UsageError(f"--rx must be a dose in Gy > 0 (value: {args.rx})")
+    if not 2 <= args.nodes <= MAX_NODES - 1:
+        raise UsageError(f"--nodes must be in [2, {MAX_NODES - 1}] (value: {args.nodes})")
+    if not 1 <= args.n_beams < args.nodes:
+        raise UsageError(f"--n-beams must be in [1, --nodes) (value: {args.n_beams})")
+    if not (math.isfinite(args.spread_K) and args.spread_K >= 0):
+        raise UsageError(f"--K must be >= 0 (value: {args.spread_K})")
+    if not (math.isfinite(args.grid_mm) and 1.0 <= args.grid_mm <= 10.0):
+        raise UsageError(f"--grid-mm must be in [1, 10] mm (value: {args.grid_mm})")
+    try:
+        smap = StructureMap.load(args.structures) if args.structures else StructureMap()
+        curve = (CTCalibration.from_csv(args.ct_curve) if args.ct_curve
+                 else CTCalibration.default())
+    except (StructureMapError, CalibrationError) as exc:
+        raise UsageError(str(exc)) from None
+    opts = ImportOptions(rx_gy=args.rx, structures=smap, calibration=curve, n_nodes=args.nodes,
+                         node_phase=args.node_phase, n_beams=args.n_beams,
+                         spread_K=args.spread_K, name=name, grid_mm=args.grid_mm)
+    files = {"structures": str(args.structures.resolve()) if args.structures else None,
+             "ct_curve": str(args.ct_curve.resolve()) if args.ct_curve else None}
+    return opts, files
 
 
 def _positive_seconds(flag: str, v: float | None) -> None:
@@ -107,6 +181,8 @@ def check_compare_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--seed must be an integer in [0, 2^31) (value: {args.seed})")
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1 (value: {args.workers})")
+    if args.fmo_workers is not None and args.fmo_workers < 1:
+        raise UsageError(f"--fmo-workers must be >= 1 (value: {args.fmo_workers})")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1 (value: {args.threads})")
     if args.scheduler is not None and not args.scheduler.strip():
@@ -117,6 +193,9 @@ def check_compare_args(args: argparse.Namespace) -> None:
         v = getattr(args, flag)
         if v is not None and not v.strip(" ,"):
             raise UsageError(f"--{flag}: empty value")
+    if args.config is not None and args.dicom:
+        raise UsageError("--config names its own instances; drop --dicom (or list the imported "
+                         "instance file in the sweep)")
     if args.config is not None and (args.solvers or args.time_limit or args.paper):
         raise UsageError("--config names its own solvers and stops; drop --solvers, --time-limit "
                          "and --paper")
@@ -150,9 +229,17 @@ def _compare_plan(args: argparse.Namespace) -> Callable[..., Reproduction]:
         except SweepError as exc:
             raise UsageError(str(exc)) from None
         return partial(run_sweep, sweep)
-    paths = (instance_files(args.instances) if args.instances
-             else patient_files(args.patients or "all"))
-    return partial(reproduce, paths, solver_specs(args), seeds=(args.seed,))
+    dicom = []
+    if args.dicom:
+        opts, files = import_options(args)
+        dicom = [DicomPatient(d, opts, files) for d in args.dicom]
+    if args.instances:
+        paths = instance_files(args.instances)
+    elif args.patients or not dicom:
+        paths = patient_files(args.patients or "all")
+    else:
+        paths = []
+    return partial(reproduce, paths, solver_specs(args), seeds=(args.seed,), dicom=dicom)
 
 
 def compare(argv: list[str], prog: str = "ckboo compare") -> int:
@@ -163,13 +250,16 @@ def compare(argv: list[str], prog: str = "ckboo compare") -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         check_compare_args(args)
+        if args.check_against is not None:
+            check_reference(args.check_against)
         plan = _compare_plan(args)
-    except (UsageError, SelectionError) as exc:
+    except (UsageError, SelectionError, ReferenceFolderError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
     command = " ".join(["python compare.py" if prog == "compare.py" else prog, *argv])
     try:
-        res = plan(out=args.out, fmo=not args.no_fmo, workers=args.workers, scheduler=args.scheduler,
+        res = plan(out=args.out, fmo=not args.no_fmo, workers=args.workers,
+                   fmo_workers=args.fmo_workers, scheduler=args.scheduler,
                    threads=args.threads, wall_cap_s=args.wall_cap, fresh=args.fresh,
                    progress=not args.no_progress, command=command)
     except (OutputDirError, OSError, SelectionError) as exc:  # an unusable --out, an unreachable
@@ -187,7 +277,26 @@ def compare(argv: list[str], prog: str = "ckboo compare") -> int:
               "run the same command again to finish", file=sys.stderr)
         return EXIT_INTERRUPTED
     _print_reproduction(res, prog)
-    return res.exit_code
+    if args.check_against is None:
+        return res.exit_code
+    return max(res.exit_code, _check_against(res.out, args.check_against, prog))
+
+
+def _check_against(out: Path, reference: Path, prog: str) -> int:
+    agreement = compare_results(out, reference)
+    path = write_csv(agreement.rows, out / "check_against.csv")
+    print(f"\ncheck against {reference}:\n{agreement.summary()}\n(every value: {path})")
+    bad = agreement.differing
+    if agreement.agrees:
+        print(f"agrees with {reference}: every row identical or within tolerance")
+        return 0
+    print(f"{prog}: {len(bad)} value(s) differ from {reference}:", file=sys.stderr)
+    for r in bad.head(40).itertuples():
+        print(f"  {r.table} {r.instance} / {r.method}: {r.item}: ours {r.ours}, reference "
+              f"{r.reference} ({r.verdict}; tolerance {r.tolerance})", file=sys.stderr)
+    if len(bad) > 40:
+        print(f"  ... and {len(bad) - 40} more in {path}", file=sys.stderr)
+    return 1
 
 
 def _print_reproduction(res: Reproduction, prog: str) -> None:
@@ -215,11 +324,50 @@ def _print_reproduction(res: Reproduction, prog: str) -> None:
               file=sys.stderr)
 
 
+# ----- import-dicom -------------------------------------------------------------------------------
+def import_dicom(argv: list[str], prog: str = "ckboo import-dicom") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Import a patient from a DICOM folder (one "
+                                "CT series and its RTSTRUCT): build its dose matrix (cached per "
+                                "user) and write its instance file. What the importer assumes: "
+                                "ckboo/planning/dicom_import.py.")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="the instance file to write")
+    p.add_argument("--name", default=None, help="the patient's name (default: the folder's)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_import_options(p)
+    a = p.parse_args(argv)
+    try:
+        opts, files = import_options(a, a.name)
+    except UsageError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_USAGE
+    try:
+        imp = import_patient(a.folder, opts, paths=files, progress=not a.no_progress)
+    except DicomImportError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    for w in imp.image.warnings:
+        print(f"{prog}: warning: {w}", file=sys.stderr)
+    img = imp.image
+    path = save_instance(imp.instance, a.out)
+    roles = ", ".join(f"{r} <- {' + '.join(n)}" for r, n in img.rois.items())
+    print(f"{img.name}: CT {img.ct_shape[0]} x {img.ct_shape[1]} x {img.ct_shape[2]} -> grid "
+          f"{' x '.join(map(str, img.phantom.shape))} (3 mm); Rx {img.prescription_gy:g} Gy; "
+          f"protocol {img.protocol}; {imp.instance.n_nodes - 1} beam nodes\n  structures: {roles}"
+          + (f"\n  left out: {', '.join(img.ignored)}" if img.ignored else "")
+          + f"\nwrote {path}")
+    return 0
+
+
 # ----- export-dicom, generate, patients, train ----------------------------------------------------
 def export_dicom(argv: list[str], prog: str = "ckboo export-dicom") -> int:
-    p = argparse.ArgumentParser(prog=prog, description="Export one method's plan on a phantom "
-                                "patient as DICOM-RT (CT series, RTSTRUCT, RTPLAN, RTDOSE).")
-    p.add_argument("patient", choices=sorted(PATIENTS))
+    p = argparse.ArgumentParser(prog=prog, description="Export one method's plan as DICOM-RT (CT "
+                                "series, RTSTRUCT, RTPLAN, RTDOSE): on a phantom patient, or on "
+                                "an imported one (its instance file RESULTS/patients/NAME.json "
+                                "says where its DICOM folder is; the plan keeps its frame of "
+                                "reference).")
+    p.add_argument("patient", help=f"a phantom ({', '.join(sorted(PATIENTS))}) or an imported "
+                                   "patient's name")
     p.add_argument("--method", required=True, help="a method of RESULTS/table1.csv, e.g. ils")
     p.add_argument("--out", type=Path, required=True, help="folder for the DICOM files")
     p.add_argument("--results", type=Path, default=Path("results"),
@@ -227,11 +375,20 @@ def export_dicom(argv: list[str], prog: str = "ckboo export-dicom") -> int:
     a = p.parse_args(argv)
     try:
         seq = sequence_from_results(a.results, a.patient, a.method)
+        if a.patient in PATIENTS:
+            source = phantom_source(a.patient)
+        else:
+            inst_file = a.results / "patients" / f"{safe_component(a.patient)}.json"
+            if not inst_file.is_file():
+                raise ValueError(f"{a.patient} is no phantom patient and {inst_file} does not "
+                                 "exist; an imported patient's plans are exported from the "
+                                 "results folder its import wrote")
+            source = source_for(a.patient, dict(load_instance(inst_file).extra))
+        patient = source.data()
     except (OSError, ValueError) as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_USAGE
-    patient = load_patient(a.patient)
-    plan = FluenceOptimizer(patient).solve(seq)
+    plan = FluenceOptimizer(patient, constraints=source.constraints).solve(seq)
     paths = export_plan(patient, plan, a.method, a.out)
     print(f"wrote {len(paths)} DICOM files to {a.out} ({len(seq)} beams, "
           f"{plan.total_mu:.0f} MU per fraction)")
@@ -331,6 +488,7 @@ def train(argv: list[str], prog: str = "ckboo train") -> int:
 COMMANDS: dict[str, tuple[str, Callable[..., int]]] = {
     "compare": ("run the solvers, fluence optimization, tables and report (= python compare.py)",
                 compare),
+    "import-dicom": ("import a patient from a DICOM CT + RTSTRUCT folder", import_dicom),
     "export-dicom": ("export a plan on a phantom patient as DICOM-RT", export_dicom),
     "train": ("train a learned solver (dqn)", train),
     "generate": ("write the validation, test or generalization instance sets", generate),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,12 +22,19 @@ from typing import Any
 import pandas as pd
 
 from ckboo.core.atomic import write_text_atomic
+from ckboo.core.instance import save_instance
+from ckboo.core.paths import safe_component
 from ckboo.core.registry import headline_solver, solvers_with_role
 from ckboo.planning import plan_quality as pq
-from ckboo.report import outputs, provenance, report
+from ckboo.planning.ct_calibration import CalibrationError
+from ckboo.planning.dicom_import import DicomImportError, ImportOptions, import_patient
+from ckboo.planning.structure_map import StructureMapError
+from ckboo.report import html_report, outputs, provenance, report
 from ckboo.report.plan_figures import plot_anatomy_beams, plot_dose_wash, plot_dvh
 from ckboo.report.tables import table1, write_csv, write_table1
 from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, make_executor
+from ckboo.runner.plan_pool import PlanPool
+from ckboo.runner.plan_store import PlanStore
 from ckboo.runner.run import (
     Interrupted,
     LoadedInstance,
@@ -51,6 +58,7 @@ class PlanQuality:
     monitor_units: dict[tuple[str, str], float]
     errors: dict[str, str]  # instance -> message
     figures: list[Path]
+    views: list[html_report.PatientView] = field(default_factory=list)  # for report.html
 
 
 @dataclass
@@ -72,32 +80,55 @@ class Reproduction:
     reused: int = 0
 
 
-def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Path, *,
-                 progress: bool = True) -> PlanQuality:
-    """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
-    MU of each plan (for the treatment time), one error per failed patient, the figures."""
-    t2, checks, figures = [], [], []
+def patient_sources(items: Sequence[LoadedInstance], *, progress: bool = True,
+                    prepared: Mapping[str, pq.PatientSource] | None = None
+                    ) -> tuple[dict[str, pq.PatientSource], dict[str, str]]:
+    """The patients among the instances (phantom or imported), and one error per patient whose
+    source cannot be made."""
+    sources: dict[str, pq.PatientSource] = {}
     errors: dict[str, str] = {}
+    for it in items:
+        if it.instance is None or not pq.is_patient(it.name, dict(it.instance.extra)):
+            continue
+        try:
+            sources[it.name] = (prepared or {}).get(it.name) or pq.source_for(
+                it.name, dict(it.instance.extra), progress=progress)
+        except Exception as exc:
+            errors[it.name] = f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}"
+    return sources, errors
+
+
+def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Path, *,
+                 progress: bool = True, store: PlanStore | None = None,
+                 pool: PlanPool | None = None,
+                 prepared: Mapping[str, pq.PatientSource] | None = None) -> PlanQuality:
+    """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
+    MU of each plan (for the treatment time), one error per failed patient, the figures. Plans
+    optimized before on the same dose matrix are read back from ``store``; with a ``pool``
+    the patients' plans are optimized in its worker processes first."""
+    t2, checks, figures, views = [], [], [], []
     mu: dict[tuple[str, str], float] = {}
     by_instance: dict[str, dict[str, list[int]]] = {}
     for job, out in result.pairs():
         if out.solution is not None and out.solution.sequence is not None:
             by_instance.setdefault(job.instance.name, {})[job.method] = list(out.solution.sequence)
-    for it in items:
-        if it.instance is None or not pq.is_patient(it.name, dict(it.instance.extra)):
-            continue
-        seqs = by_instance.get(it.name)
-        if not seqs:
+    sources, errors = patient_sources(items, progress=progress, prepared=prepared)
+    sources = {n: s for n, s in sources.items() if by_instance.get(n)}
+    if pool is not None and store is not None:
+        errors.update(pool.optimize(sources, by_instance, out_dir, progress=progress))
+    for name, src in sources.items():
+        if name in errors:
             continue
         try:
-            pp = pq.plan_patient(it.name, seqs, progress=progress)
+            pp = pq.plan_patient(src, by_instance[name], progress=progress, store=store)
         except Exception as exc:  # one patient's failure must not lose the others
-            errors[it.name] = f"{it.name}: plan quality failed: {type(exc).__name__}: {exc}"
+            errors[name] = f"{name}: plan quality failed: {type(exc).__name__}: {exc}"
             continue
         for method, plan in pp.plans.items():
-            mu[it.name, method] = plan.total_mu
+            mu[name, method] = plan.total_mu
         t2 += pq.table2_rows(pp)
         checks += pq.check_rows(pp)
+        views.append(html_report.patient_view(pp))
         figures.append(plot_dvh(pp, Path(out_dir)))
         best = _dose_wash_method(list(pp.plans))
         if best is not None:
@@ -105,7 +136,8 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
         if best is not None and pp.full_plan() is not None:
             figures.append(plot_dose_wash(pp, best, Path(out_dir)))
     return PlanQuality(pd.DataFrame(t2, columns=pq.TABLE2_COLUMNS),
-                       pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), mu, errors, figures)
+                       pd.DataFrame(checks, columns=pq.CHECK_COLUMNS), mu, errors, figures,
+                       views)
 
 
 def _dose_wash_method(methods: Sequence[str]) -> str | None:
@@ -121,21 +153,67 @@ def _dose_wash_method(methods: Sequence[str]) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
+class DicomPatient:
+    """A patient to import from a DICOM folder (``compare.py --dicom``); ``files`` are the
+    structure map's and CT curve's paths, recorded in the instance file."""
+
+    folder: Path
+    options: ImportOptions = field(default_factory=ImportOptions)
+    files: Mapping[str, str | None] = field(default_factory=dict)
+
+
+def import_dicom_patients(requests: Sequence[DicomPatient], out_dir: Path, *,
+                          progress: bool = True
+                          ) -> tuple[list[Path], dict[str, pq.PatientSource], list[str], list[str]]:
+    """Each folder imported (dose matrix built or read from the cache) and its instance file
+    written to ``out/patients/``: the files, the patients, one error per failed folder (the
+    others still run) and the importer's warnings."""
+    paths, sources, errors, warnings = [], {}, [], []
+    for req in requests:
+        try:
+            imp = import_patient(req.folder, req.options, paths=dict(req.files), progress=progress)
+        except (DicomImportError, StructureMapError, CalibrationError) as exc:
+            errors.append(str(exc))
+            continue
+        name = imp.image.name
+        if name in sources:
+            errors.append(f"{req.folder}: a second patient named {name!r}; give --name")
+            continue
+        path = save_instance(imp.instance, out_dir / "patients" / f"{safe_component(name)}.json")
+        src = pq.PatientSource(name, dicom=dict(imp.instance.extra["patient"]["source"]),
+                               progress=progress)
+        src._cached = (imp.patient, imp.constraints)
+        paths.append(path)
+        sources[name] = src
+        warnings += [f"{name}: {w}" for w in imp.image.warnings]
+        if imp.image.ignored:
+            warnings.append(f"{name}: structures with no role, left out: "
+                            + ", ".join(imp.image.ignored))
+    return paths, sources, errors, warnings
+
+
 def reproduce(instances: Sequence[str | Path], solvers: Sequence[SolverSpec], *,
               seeds: Sequence[int] = (0,), out: str | Path = "results", fmo: bool = True,
               workers: int = 1, scheduler: str | None = None, threads: int | None = None,
               wall_cap_s: float = DEFAULT_SAFETY_CAP_S, fresh: bool = False, progress: bool = True,
-              command: str = "") -> Reproduction:
+              command: str = "", dicom: Sequence[DicomPatient] = (),
+              fmo_workers: int | None = None) -> Reproduction:
     """Every solver on every instance file (a job per instance x solver x stop x seed),
     fluence optimization of the patients' plans, Table 1 and 2, the clinical check, the
-    figures and the report, into ``out``. ``command`` is recorded in ``run.json``."""
+    figures and the report, into ``out``. ``dicom``: patients imported from DICOM folders
+    first, their instance files written to ``out/patients/``. ``fmo_workers``: processes for the
+    dose builds and fluence optimizations (default: the machine's cores). ``command`` is
+    recorded in ``run.json``."""
     paths = list(dict.fromkeys(Path(p).resolve() for p in instances))  # a file given twice runs once
     out_dir = prepare_out_dir(Path(out))
     lock = RunLock(out_dir).acquire()
     try:
+        imported = import_dicom_patients(dicom, out_dir, progress=progress) if dicom else None
         return _reproduce(paths, list(solvers), tuple(seeds), out_dir, fmo=fmo, workers=workers,
                           scheduler=scheduler, threads=threads, wall_cap_s=wall_cap_s, fresh=fresh,
-                          progress=progress, command=command)
+                          progress=progress, command=command, imported=imported,
+                          fmo_workers=fmo_workers)
     finally:
         lock.release()
 
@@ -160,25 +238,41 @@ def _solve(items: list[LoadedInstance], specs: list[SolverSpec], seeds: tuple[in
 
 def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...], out: Path, *,
                fmo: bool, workers: int, scheduler: str | None, threads: int | None,
-               wall_cap_s: float, fresh: bool, progress: bool, command: str) -> Reproduction:
+               wall_cap_s: float, fresh: bool, progress: bool, command: str,
+               imported: tuple | None = None, fmo_workers: int | None = None) -> Reproduction:
     t_start = time.perf_counter()
     wall: dict[str, float] = {}
-    items = load_all(paths)
-    load_errors = [it.error for it in items if it.error]
+    dicom_paths, prepared, dicom_errors, warnings = imported or ([], {}, [], [])
+    items = load_all([*paths, *dicom_paths])
+    load_errors = [*dicom_errors, *(it.error for it in items if it.error)]
     store = JobStore(out)
     store.remove_partial_writes()  # a killed run's half-done writes; we hold the folder's lock
-    warnings = []
-    if fresh and (n := store.clear()):
-        warnings.append(f"--fresh: removed {n} stored job(s)")
-    result, executor, jobs = _solve(items, specs, seeds, store, workers=workers,
-                                    scheduler=scheduler, threads=threads, wall_cap_s=wall_cap_s,
-                                    progress=progress)
-    wall["solve"] = time.perf_counter() - t_start
-    pq_result = None
-    if fmo:
-        t0 = time.perf_counter()
-        pq_result = plan_quality(result, items, out, progress=progress)
-        wall["plan_quality"] = time.perf_counter() - t0
+    plans = PlanStore(out)
+    if fresh and (n := store.clear() + plans.clear()):
+        warnings.append(f"--fresh: removed {n} stored job(s) and plan(s)")
+    pool = None
+    if fmo:  # the dose matrices build beside the solving, in the cores its jobs leave
+        pool = PlanPool(fmo_workers, busy=0 if scheduler else workers)
+        sources, _ = patient_sources(items, progress=progress, prepared=prepared)
+        pool.start_dose_builds(sources)
+    try:
+        result, executor, jobs = _solve(items, specs, seeds, store, workers=workers,
+                                        scheduler=scheduler, threads=threads,
+                                        wall_cap_s=wall_cap_s, progress=progress)
+        wall["solve"] = time.perf_counter() - t_start
+        pq_result = None
+        if fmo:
+            t0 = time.perf_counter()
+            pq_result = plan_quality(result, items, out, progress=progress, store=plans,
+                                     pool=pool, prepared=prepared)
+            wall["plan_quality"] = time.perf_counter() - t0
+    except BaseException:  # Ctrl-C or a failure: the workers stop now, not after their builds
+        if pool is not None:
+            pool.terminate()
+        raise
+    finally:
+        if pool is not None:
+            pool.close()
     errors = pq_result.errors if pq_result else {}
     df = table1(result, items, monitor_units=pq_result.monitor_units if pq_result else None,
                 errors=errors)
@@ -187,19 +281,24 @@ def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...
     checks = pq_result.checks if pq_result is not None else None
     if t2 is not None and checks is not None and len(t2):
         written += [write_csv(t2, out / "table2.csv"), write_csv(checks, out / "clinical_check.csv")]
-    code = 1 if (df["status"] == "failed").any() or errors else 0
+    code = 1 if (df["status"] == "failed").any() or errors or dicom_errors else 0
     t0 = time.perf_counter()
     figures = report.make_figures(df, items, out, pq_result.figures if pq_result else [])
     wall["report_figures"] = time.perf_counter() - t0
     wall["total"] = time.perf_counter() - t_start
     files = [*written, *[f for fs in figures.values() for f in fs]]
-    names = [str(Path(f).relative_to(out)) for f in files] + ["report.md"]
+    html_page = html_report.write_html_report(out, df, t2, pq_result.views if pq_result else [],
+                                              headline_solver(), {"command": command})
+    html_files = [html_page, out / html_report.plotly_asset(out)]
+    names = [str(Path(f).relative_to(out)) for f in [*files, *dicom_paths, *html_files]] + [
+        "report.md"]
     budgets = {j.method: {"solver": j.solver, "kind": j.stop.kind, **j.stop.as_dict(),
                           "params": {k: str(v) for k, v in j.params.items()}} for j in jobs}
     info = provenance.run_info(
         command=command, seeds=list(seeds), budgets=budgets, fmo=fmo, wall_s=wall,
         files=[*names, "run.json"], exit_code=code, out_dir=out,
-        execution={"executor": getattr(executor, "name", "serial"),
+        execution={"fmo_workers": pool.processes if pool is not None else 0,
+                   "executor": getattr(executor, "name", "serial"),
                    "workers": getattr(executor, "workers", 1), "threads_per_job": executor.threads,
                    "jobs": len({j.key for j in jobs}), "computed": result.computed,
                    "reused": result.reused})

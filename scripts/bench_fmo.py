@@ -30,7 +30,7 @@ from tqdm import tqdm
 from ckboo.core.threads import set_job_threads
 from ckboo.planning.fmo import FluenceOptimizer, default_protocol
 from ckboo.planning.patients import PATIENTS, load_patient
-from ckboo.report.report import cpu_model
+from ckboo.report.provenance import cpu_model
 from ckboo.runner.bench import merge_groups
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to

@@ -119,3 +119,15 @@ def mini_patient(tmp_path_factory):
     case = PatientCase(spec, n_beams_nodes=8, node_phase=0.3, n_beams=3)
     return load_patient("mini", case=case, cache_dir=tmp_path_factory.mktemp("dose"),
                         progress=False)
+
+
+@pytest.fixture(scope="session")
+def mini_dicom(mini_patient, tmp_path_factory):
+    """The mini patient exported as DICOM (CT, RTSTRUCT, RTPLAN, RTDOSE) with one plan."""
+    from ckboo.planning.dicom_export import export_plan
+    from ckboo.planning.fmo import FluenceOptimizer
+
+    plan = FluenceOptimizer(mini_patient).solve([5, 1, 3])
+    out = tmp_path_factory.mktemp("mini_dicom") / "mini"
+    export_plan(mini_patient, plan, "test", out)
+    return out

@@ -48,3 +48,22 @@ def torch_threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(prev)
+
+
+def blas_limit(n: int) -> None:
+    """This process's BLAS (OpenBLAS, MKL) threads. Set per job, as torch's and CP-SAT's are:
+    N jobs side by side otherwise each start a thread per core; and a threaded dot product
+    splits its sum by thread, so the count changes the last bits of a result."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=max(1, int(n)), user_api="blas")
+
+
+@contextmanager
+def blas_threads(n: int) -> Iterator[None]:
+    """Run a block with ``n`` BLAS threads, then restore the caller's setting. The fluence
+    optimization runs on one, so that its plans are the same on any core count."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=max(1, int(n)), user_api="blas"):
+        yield

@@ -9,10 +9,12 @@ the DVH from RTDOSE + RTSTRUCT with dicompyler-core.
 
 - Axes: ours are x patient-left, y superior, z anterior; DICOM's patient axes (LPS) are x left,
   y posterior, z superior, so (x, y, z) -> (x, -z, y); the patient is head first supine.
-- CT: one axial slice per 3 mm over the planning-CT length, HU = 1000 (density - 1).
-- RTSTRUCT: closed planar contours of every structure (the masks' 0.5 iso-lines through the voxel
-  centres, so a voxel centre lies inside a contour exactly when the voxel is in the mask; holes,
-  as in the rib shell, are contours inside contours).
+- CT: one axial slice per 3 mm over the whole body length the dose engine sees, HU through the
+  CT calibration curve (:mod:`ckboo.planning.ct_calibration`), so that the importer
+  (:mod:`ckboo.planning.dicom_import`) reads the same densities back, up to HU rounding.
+- RTSTRUCT: closed planar contours of every structure over the scored length (the masks' 0.5
+  iso-lines through the voxel centres, so a voxel centre lies inside a contour exactly when the
+  voxel is in the mask; holes, as in the rib shell, are contours inside contours).
 - RTDOSE: the course dose (Gy) on the CT grid; a coarse dose-matrix row's dose fills all the
   voxels it stands for (:mod:`ckboo.planning.scoring`).
 - RTPLAN: one static 6 MV beam per node in delivery order, SAD 800 mm, MU per fraction; the
@@ -36,6 +38,7 @@ from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian, gene
 
 from ckboo.core.atomic import write_atomic
 from ckboo.core.paths import safe_component
+from ckboo.planning.ct_calibration import CTCalibration
 from ckboo.planning.fmo import N_FRACTIONS, Plan
 from ckboo.planning.patients import PatientData
 
@@ -131,15 +134,17 @@ def _save(ds: FileDataset, path: Path) -> Path:
     return path
 
 
-def ct_slices(patient: PatientData, series: Series, info: dict, out: Path) -> list[Dataset]:
+def ct_slices(patient: PatientData, series: Series, info: dict, out: Path,
+              calibration: CTCalibration | None = None) -> list[Dataset]:
     ph = patient.phantom
-    hu = np.round(1000.0 * (ph.density - 1.0)).astype(np.int16)
+    curve = calibration or CTCalibration.default()
+    hu = np.round(curve.to_hu(ph.density)).astype(np.int16)
     written = []
     for n, j in enumerate(series.slices):
         uid = _uid(info["patient"], "ct", int(j))
         ds = _base(CT_STORAGE, uid, "CT", info)
         ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        ds.PatientPosition = "HFS"
+        ds.PatientPosition = patient.phantom.patient_position
         ds.InstanceNumber = n + 1
         ds.ImagePositionPatient = series.image_position(int(j))
         ds.ImageOrientationPatient = [1, 0, 0, 0, 1, 0]
@@ -171,8 +176,8 @@ def slice_contours(mask2d: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> list[n
             for line in gen.lines(0.5) if len(line) >= 4]
 
 
-def rtstruct(patient: PatientData, series: Series, cts: list[Dataset], info: dict, out: Path
-             ) -> Dataset:
+def rtstruct(patient: PatientData, series: Series, cts: list[Dataset], info: dict, out: Path,
+             scored: np.ndarray) -> Dataset:
     ds = _base(RTSTRUCT_STORAGE, _uid(info["patient"], "rtstruct"), "RTSTRUCT", info)
     ds.StructureSetLabel, ds.StructureSetName = "ckboo", f"{info['patient']} phantom"
     ds.StructureSetDate, ds.StructureSetTime = info["date"], "000000"
@@ -199,6 +204,8 @@ def rtstruct(patient: PatientData, series: Series, cts: list[Dataset], info: dic
     ys = -(ph.origin[2] + ph.spacing * np.arange(nz)[::-1])
     rois, contours, observations = Sequence(), Sequence(), Sequence()
     for number, name in enumerate(EXPORTED, start=1):
+        if name not in ph.masks:  # an imported patient without this organ contoured
+            continue
         roi = Dataset()
         roi.ROINumber, roi.ReferencedFrameOfReferenceUID = number, info["frame"]
         roi.ROIName, roi.ROIGenerationAlgorithm = name, "AUTOMATIC"
@@ -208,6 +215,8 @@ def rtstruct(patient: PatientData, series: Series, cts: list[Dataset], info: dic
         seq = Sequence()
         mask = ph.masks[name]
         for ct, j in zip(cts, series.slices, strict=True):
+            if not scored[int(j)]:
+                continue
             img = series.to_pixels(mask, int(j))
             for line in slice_contours(img, xs, ys):
                 c = Dataset()
@@ -245,7 +254,7 @@ def rtplan(patient: PatientData, plan: Plan, struct: Dataset, info: dict, out: P
     rx = Dataset()
     rx.DoseReferenceNumber, rx.DoseReferenceStructureType = 1, "VOLUME"
     rx.DoseReferenceType, rx.DeliveryMaximumDose = "TARGET", float(plan.dose_gy.max())
-    rx.TargetPrescriptionDose = float(patient.case.spec.prescription_gy)
+    rx.TargetPrescriptionDose = patient.prescription_gy
     rx.ReferencedROINumber = EXPORTED.index("Target") + 1
     ds.DoseReferenceSequence = Sequence([rx])
     iso = to_dicom(patient.isocenter)
@@ -321,14 +330,16 @@ def export_plan(patient: PatientData, plan: Plan, method: str, out: Path) -> lis
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ph = patient.phantom
-    slices = np.flatnonzero(ph.in_scan()[0, :, 0])
-    series = Series(slices, ph.spacing, ph.origin, ph.shape)
+    scored = ph.in_scan()[0, :, 0]
+    series = Series(np.arange(ph.shape[1]), ph.spacing, ph.origin, ph.shape)
+    dose_series = Series(np.flatnonzero(scored), ph.spacing, ph.origin, ph.shape)
     info = {"patient": patient.name, "method": method, "date": dt.date(2026, 1, 1).strftime("%Y%m%d"),
-            "study": _uid(patient.name, "study"), "frame": _uid(patient.name, "frame")}
+            "study": _uid(patient.name, "study"),
+            "frame": ph.frame_uid or _uid(patient.name, "frame")}
     cts = ct_slices(patient, series, info, out)
-    struct = rtstruct(patient, series, cts, info, out)
+    struct = rtstruct(patient, series, cts, info, out, scored)
     rtp = rtplan(patient, plan, struct, info, out)
-    rtdose(patient, plan, series, rtp, info, out)
+    rtdose(patient, plan, dose_series, rtp, info, out)
     return sorted(out.glob("*.dcm"))
 
 

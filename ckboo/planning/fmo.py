@@ -17,8 +17,10 @@ plan's maximum to the same value: the target may run hot up to the 60 % prescrip
 (Dmax <= Rx / 0.60), the range CyberKnife planners use (prescription to the 60-85 % isodose), and
 the ring penalty pushes towards steep fall-off; ``Rx_isodose`` in the metrics reports where each
 plan lands. Voxels in more than one structure count once, for the structure of higher priority
-(paper 4.4). For speed the objective sees every PTV voxel and a deterministic, evenly strided
-sample of at most ``max_voxels_per_structure`` voxels of every other structure; every reported
+(paper 4.4). For speed the objective sees every PTV voxel and a deterministic sample of about
+``max_voxels_per_structure`` voxels of every other structure (those on a skewed lattice of the
+whole grid: even through the structure, and the same voxels whenever the structure has the same
+ones, so that an imported copy of a patient samples what the original does); every reported
 metric uses the full voxel set.
 
 After the solve the plan is scaled so that target D95 equals the prescription exactly (the
@@ -30,6 +32,7 @@ paper's procedure).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -38,10 +41,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import minimize
 
-from ckboo.core.threads import job_threads
+from ckboo.core.threads import blas_threads, job_threads
 from ckboo.planning.clinical_check import LUNG_SBRT_5FX, CheckRow, check_plan
 from ckboo.planning.dvh import conformity, dose_at_volume, oar_metrics, target_metrics
-from ckboo.planning.patients import OARS, PatientData, RowSet
+from ckboo.planning.patients import PatientData, PatientLayout, RowSet
 
 CLARABEL_GAP_REL = 1e-6  # Clarabel's relative duality gap at termination (against max(1, |obj|))
 CLARABEL_GAP_ABS = 1e-10  # and its absolute one: it stops at whichever is met first
@@ -133,22 +136,40 @@ class Plan:
         return all(c.passed for c in self.checks)
 
 
-def ring_rows(patient: PatientData, inner_mm: float = 10.0, outer_mm: float = 30.0) -> RowSet:
+def ring_rows(patient: PatientLayout, inner_mm: float = 10.0, outer_mm: float = 30.0) -> RowSet:
     """Rows of normal tissue (no target, no organ) between 1 and 3 cm from the PTV."""
     from scipy.ndimage import distance_transform_edt
 
     ph = patient.phantom
     dist = distance_transform_edt(~ph.masks["Target"], sampling=ph.spacing)
     ring = (dist > inner_mm) & (dist <= outer_mm) & ph.masks["Body"]
-    for name in ("Target", *OARS):
+    for name in ("Target", *patient.oars):
         ring &= ~ph.masks[name]
     return patient.rows_in(ring)
 
 
-def _sample(rows: np.ndarray, k: int) -> np.ndarray:
-    if rows.size <= k:
-        return rows
-    return rows[np.linspace(0, rows.size - 1, k).astype(np.int64)]
+def _lattice_step(n: int, k: int, shape: tuple[int, int, int]) -> int:
+    """The step m of the flat-index lattice: about n / k, odd and sharing no factor with the
+    grid's row and plane lengths, so that the lattice is a skewed one through space (no columns
+    or planes) and takes fine rows and the coarse rows' representatives alike."""
+    _, ny, nz = shape
+    m = max(1, n // k) | 1
+    while math.gcd(m, nz) != 1 or math.gcd(m, ny * nz) != 1:
+        m += 2
+    return m
+
+
+def _sample(voxels: np.ndarray, k: int, shape: tuple[int, int, int]) -> np.ndarray:
+    """Positions (ascending) of the structure's rows whose voxel lies on a lattice of the whole
+    grid: flat index = 0 mod m, m about n / k (so about k of them). The sample lies evenly
+    through the structure and depends on which voxels it has, not on their order: one voxel
+    more or less changes at most one sampled voxel (unless the count crosses a multiple of k,
+    which changes m), where the evenly strided sample it replaced shifted every one of them
+    (and moved the organs' Dmax by up to 3 Gy)."""
+    if voxels.size <= k:
+        return np.arange(voxels.size)
+    m = _lattice_step(voxels.size, k, shape)
+    return np.flatnonzero(voxels.astype(np.int64) % m == 0)
 
 
 def mu_per_beam(weights: np.ndarray, rects: np.ndarray, beam_of: np.ndarray, n_beams: int
@@ -382,24 +403,51 @@ def _solve_clarabel(P, S, B, terms, rx, proto, Dm, hard, upper, n, obj_scale: fl
     return np.clip(np.asarray(x.value), 0, upper), str(prob.status), bound
 
 
+def _has_lungs(patient: PatientLayout) -> bool:
+    return any(side in patient.oars for side in ("Right Lung", "Left Lung"))
+
+
 class FluenceOptimizer:
     """FMO for one patient: the structure rows and samples are prepared once per patient."""
 
-    def __init__(self, patient: PatientData, protocol: Protocol | None = None,
+    def __init__(self, patient: PatientLayout, protocol: Protocol | None = None,
                  constraints=LUNG_SBRT_5FX):
+        # a layout without its dose matrix can score stored plans (metrics, checks); solving
+        # needs the matrix: :meth:`with_dose` gives it
         self.patient = patient
-        self.rx = float(patient.case.spec.prescription_gy)
+        self.rx = patient.prescription_gy
         self.protocol = protocol or default_protocol(self.rx)
-        self.constraints = constraints
+        # a limit on an organ the patient has not contoured cannot be checked (an imported CT)
+        have = {"Target", *patient.oars, *(("Lungs-GTV",) if _has_lungs(patient) else ())}
+        self.constraints = tuple(c for c in constraints if c.structure in have)
+        self.unchecked = tuple(c for c in constraints if c.structure not in have)
         self.rows_excl = patient.structure_rows()
         self.rows_excl["Ring"] = ring_rows(patient)
         self.rows_full = self._full_rows()
+
+    def with_dose(self, patient: PatientData) -> None:
+        """Give the optimizer its patient's dose matrix (the layout must be the same patient)."""
+        if patient.name != self.patient.name or patient.voxel_index.size != self.patient.voxel_index.size:
+            raise ValueError(f"{patient.name}: the dose matrix is not {self.patient.name}'s")
+        self.patient = patient
+
+    def _dose(self):
+        dm = getattr(self.patient, "dose", None)
+        if dm is None:
+            raise ValueError(f"{self.patient.name}: solving a plan needs the dose matrix; "
+                             "give it with with_dose()")
+        return dm
 
     def _full_rows(self) -> dict[str, RowSet]:
         """Rows of each structure with overlaps kept (how clinical DVHs are computed)."""
         masks = self.patient.phantom.masks
         out = {name: self.patient.rows_in(m) for name, m in masks.items()}
-        out["Lungs-GTV"] = self.patient.rows_in(masks["Right Lung"] | masks["Left Lung"])
+        if _has_lungs(self.patient):
+            lungs = np.zeros(self.patient.phantom.shape, dtype=bool)
+            for side in ("Right Lung", "Left Lung"):
+                if side in masks:
+                    lungs |= masks[side]
+            out["Lungs-GTV"] = self.patient.rows_in(lungs)
         return out
 
     def beam_columns(self, beams: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -411,7 +459,7 @@ class FluenceOptimizer:
         if unknown:
             raise ValueError(f"{self.patient.name}: nodes {unknown} are not beam nodes")
         ids = np.array([index[b] for b in beams])
-        return self.patient.dose.columns_of(ids), ids
+        return self._dose().columns_of(ids), ids
 
     def _system(self, cols: np.ndarray, rows: np.ndarray
                 ) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
@@ -420,7 +468,7 @@ class FluenceOptimizer:
         The scatter is rank one per beam; materialized it would make A dense in every voxel a
         beam's scatter reaches, so the optimizer keeps it factored through B x (one auxiliary
         value per beam)."""
-        dm = self.patient.dose
+        dm = self._dose()
         beams = np.unique(dm.beamlet_beam[cols])
         P = sp.csr_matrix(dm.primary[:, cols][rows]) / 100.0  # cGy per MU -> Gy per MU
         S = sp.csr_matrix(dm.scatter[:, beams][rows]) / 100.0
@@ -428,6 +476,10 @@ class FluenceOptimizer:
         return P, S, sp.csr_matrix(B)
 
     def solve(self, beams: list[int]) -> Plan:
+        with blas_threads(1):  # a threaded dot product sums by thread: one, on any machine
+            return self._solve(beams)
+
+    def _solve(self, beams: list[int]) -> Plan:
         t0 = time.perf_counter()
         cols, _ = self.beam_columns(list(beams))
         proto = self.protocol
@@ -462,7 +514,8 @@ class FluenceOptimizer:
             if r is None or r.size == 0:
                 continue
             k = r.size if p.structure == "Target" else proto.max_voxels_per_structure
-            rows_used[p.structure] = r.subset(_sample(np.arange(r.size), k))
+            rows_used[p.structure] = r.subset(_sample(self.patient.voxel_index[r.rows], k,
+                                                      self.patient.phantom.shape))
         all_rows = np.unique(np.concatenate([r.rows for r in rows_used.values()]))
         P, S, B = self._system(cols, all_rows)
         where = {s: np.searchsorted(all_rows, r.rows) for s, r in rows_used.items()}
@@ -487,7 +540,7 @@ class FluenceOptimizer:
 
     def _smoothing_operator(self, cols: np.ndarray) -> sp.csr_matrix:
         """Differences of neighbouring beamlets along the leaf travel, within each leaf row."""
-        dm = self.patient.dose
+        dm = self._dose()
         rects, beam = dm.beamlets[cols], dm.beamlet_beam[cols]
         order = np.lexsort((rects[:, 0], rects[:, 2], beam))
         a, b = order[:-1], order[1:]
@@ -499,7 +552,7 @@ class FluenceOptimizer:
                              shape=(a.size, cols.size))
 
     def _finish(self, beams, cols, x, status, proto, rounds, t0) -> Plan:
-        dm = self.patient.dose
+        dm = self._dose()
         dose = dm.dose(x, cols) / 100.0
         tr = self.rows_full["Target"]
         d95 = dose_at_volume(dose[tr.rows], 95, tr.volume)
@@ -518,6 +571,40 @@ class FluenceOptimizer:
                     solve_seconds=time.perf_counter() - t0, rounds=rounds, checks=checks,
                     protocol=proto)
 
+    def plan_record(self, plan: Plan) -> dict:
+        """A plan as arrays and plain values, for the plan store (:meth:`plan_from_record`)."""
+        return {"arrays": {"weights": plan.weights, "dose_gy": plan.dose_gy,
+                           "mu_per_beam": plan.mu_per_beam},
+                "meta": {"beams": [int(b) for b in plan.beams], "total_mu": plan.total_mu,
+                         "beam_on_min": plan.beam_on_min, "normalization": plan.normalization,
+                         "status": plan.status, "objective": plan.objective,
+                         "solve_seconds": plan.solve_seconds, "rounds": plan.rounds,
+                         "penalties": [[p.structure, p.kind, p.threshold_gy, p.weight]
+                                       for p in plan.protocol.penalties]}}
+
+    def plan_from_record(self, record: dict, beams: list[int]) -> Plan | None:
+        """The stored plan, its metrics and checks recomputed from its dose; None when the
+        record does not fit this patient (then the plan is optimized again)."""
+        try:
+            arr, meta = record["arrays"], record["meta"]
+            dose = np.asarray(arr["dose_gy"], dtype=np.float64)
+            if dose.shape != (self.patient.voxel_index.size,) or sorted(set(meta["beams"])) != \
+                    sorted(set(beams)):
+                return None
+            proto = replace(self.protocol, penalties=tuple(
+                Penalty(str(a), str(b), float(c), float(d)) for a, b, c, d in meta["penalties"]))
+            checks = check_plan(self.metrics(dose), self.rx, self.constraints)
+            return Plan(patient=self.patient.name, beams=list(meta["beams"]),
+                        weights=np.asarray(arr["weights"]), dose_gy=dose,
+                        mu_per_beam=np.asarray(arr["mu_per_beam"]),
+                        total_mu=float(meta["total_mu"]), beam_on_min=float(meta["beam_on_min"]),
+                        normalization=float(meta["normalization"]), status=str(meta["status"]),
+                        objective=float(meta["objective"]),
+                        solve_seconds=float(meta["solve_seconds"]), rounds=int(meta["rounds"]),
+                        checks=checks, protocol=proto)
+        except (KeyError, TypeError, ValueError):
+            return None
+
     def metrics(self, dose: np.ndarray) -> dict[tuple[str, str], float]:
         rows = self.rows_full
         out: dict[tuple[str, str], float] = {}
@@ -526,7 +613,7 @@ class FluenceOptimizer:
             out["Target", k] = v
         # the prescription isodose: Rx as % of the maximum (CyberKnife plans: 60-85 %)
         out["Target", "Rx_isodose"] = 100.0 * self.rx / out["Target", "Dmax"]
-        for s in (*OARS, "Lungs-GTV"):
+        for s in (*self.patient.oars, *(("Lungs-GTV",) if "Lungs-GTV" in rows else ())):
             for k, v in oar_metrics(dose[rows[s].rows], rows[s].volume).items():
                 out[s, k] = v
         body = rows["Body"]

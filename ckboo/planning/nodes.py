@@ -27,16 +27,18 @@ GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 
 @dataclass(frozen=True)
 class Workspace:
-    body_semi_axes_xz: tuple[float, float]  # the body's cross-section, centred on x = z = 0
+    body_semi_axes_xz: tuple[float, float]  # the body's cross-section
     clearance_mm: float = 50.0
     face_mm: float = 520.0
+    center_xz: tuple[float, float] = (0.0, 0.0)  # the cross-section's centre (x, z)
 
     def reachable(self, isocenter: np.ndarray, directions: np.ndarray, sad_mm: float) -> np.ndarray:
         a, c = (s + self.clearance_mm for s in self.body_semi_axes_xz)
+        cx, cz = self.center_xz
         ok = np.ones(directions.shape[0], dtype=bool)
         for s in np.linspace(self.face_mm, sad_mm, 8):
             p = isocenter + s * directions
-            ok &= (p[:, 0] / a) ** 2 + (p[:, 2] / c) ** 2 > 1.0
+            ok &= ((p[:, 0] - cx) / a) ** 2 + ((p[:, 2] - cz) / c) ** 2 > 1.0
         return ok
 
 

@@ -31,6 +31,7 @@ from ckboo.core.atomic import write_atomic
 from ckboo.core.cache import user_cache_dir
 from ckboo.core.defaults import DEFAULT_K
 from ckboo.core.instance import FORMAT, Instance
+from ckboo.core.paths import safe_component
 from ckboo.planning.dose_engine import (
     BeamGeometry,
     BeamModel,
@@ -44,7 +45,10 @@ from ckboo.planning.nodes import NodeSet, Workspace, cyberknife_nodes
 from ckboo.planning.phantom import Phantom, PhantomSpec, build_phantom
 from ckboo.planning.scoring import FINE_MARGIN_MM, DoseRows, dose_rows
 
-CACHE_DIR = user_cache_dir("dose")
+
+def dose_cache_dir() -> Path:
+    """The user's dose-matrix cache, read when asked (``CKBOO_CACHE_DIR`` set later counts)."""
+    return user_cache_dir("dose")
 ENGINE_VERSION = "pb-2"
 OARS = ("Right Lung", "Left Lung", "Ribs", "Heart", "Esophagus", "Spinal Cord", "Trachea")
 
@@ -105,6 +109,15 @@ class PatientLayout:
     scoring: DoseRows  # which voxels the dose-matrix rows are, and the volume of each
 
     @property
+    def oars(self) -> tuple[str, ...]:
+        """The protocol's organs this patient has contoured (a phantom has them all)."""
+        return tuple(o for o in OARS if o in self.phantom.masks and self.phantom.masks[o].any())
+
+    @property
+    def prescription_gy(self) -> float:
+        return float(self.case.spec.prescription_gy)
+
+    @property
     def voxel_index(self) -> np.ndarray:
         """Flat (C order) phantom index of each dose-matrix row's voxel."""
         return self.scoring.voxel_index
@@ -135,6 +148,7 @@ class PatientLayout:
 class PatientData(PatientLayout):
     dose: DoseMatrix
     build_seconds: float = 0.0
+    dose_hash: str = ""  # sha256 of the cached dose-matrix file: what a stored plan was made from
 
 
 
@@ -175,12 +189,25 @@ def shape_field(ptv_points: np.ndarray, source: np.ndarray, iso: np.ndarray,
     return grid[keep]
 
 
-def _cache_key(case: PatientCase, model: BeamModel, nodes: NodeSet) -> str:
+def _cache_key(case: PatientCase, model: BeamModel, nodes: NodeSet, content: str = "") -> str:
     h = hashlib.sha256()
     h.update(repr((ENGINE_VERSION, case, model, MLC_FIELD_MM, BEAMLET_MM,
                    FIELD_MARGIN_MM, FINE_MARGIN_MM)).encode())
     h.update(np.ascontiguousarray(nodes.coords).tobytes())
+    h.update(content.encode())  # an imported patient's image and masks (a phantom: its spec)
     return h.hexdigest()[:16]
+
+
+def layout_content_hash(phantom: Phantom) -> str:
+    """What an imported patient's dose matrix depends on beyond its case: density and masks."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(phantom.density).tobytes())
+    h.update(repr((phantom.density.shape, tuple(phantom.origin), phantom.spacing,
+                   phantom.scan_y_mm)).encode())
+    for name in sorted(phantom.masks):
+        h.update(name.encode())
+        h.update(np.packbits(phantom.masks[name]).tobytes())
+    return h.hexdigest()
 
 
 def _save_dose(path: Path, dm: DoseMatrix, voxel_index: np.ndarray) -> None:
@@ -193,6 +220,46 @@ def _save_dose(path: Path, dm: DoseMatrix, voxel_index: np.ndarray) -> None:
                  beamlets=dm.beamlets, voxel_index=voxel_index)
 
     write_atomic(path, write, binary=True)
+    write_atomic(_hash_path(path), lambda fh: fh.write(_file_sha256(path) + "\n"))
+
+
+def _hash_path(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 24):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def dose_file_hash(path: Path) -> str | None:
+    """The content hash of a cached dose matrix, from the file beside it (written with the
+    matrix, so reading it costs nothing), or None where the matrix is not cached."""
+    if not path.is_file():
+        return None
+    side = _hash_path(path)
+    try:
+        text = side.read_text().strip()
+        if len(text) == 64:
+            return text
+    except OSError:
+        pass
+    digest = _file_sha256(path)  # a cache written before the hash file existed
+    write_atomic(side, lambda fh: fh.write(digest + "\n"))
+    return digest
+
+
+def dose_cache_path(layout: PatientLayout, model: BeamModel | None = None,
+                    cache_dir: Path | None = None, content: str | None = None) -> Path:
+    """Where the layout's dose matrix is cached (whether or not it is there yet)."""
+    model = model or BeamModel()
+    if content is None:
+        content = layout_content_hash(layout.phantom) if layout.phantom.scan_y_mm else ""
+    key = _cache_key(layout.case, model, layout.nodes, content)
+    return Path(cache_dir or dose_cache_dir()) / f"{safe_component(layout.name)}-{key}.npz"
 
 
 def _load_dose(path: Path) -> tuple[DoseMatrix, np.ndarray]:
@@ -231,11 +298,22 @@ def compute_dose(phantom: Phantom, nodes: NodeSet, iso: np.ndarray, voxel_index:
     return DoseMatrix(primary, scatter, np.concatenate(bl_beam), np.vstack(bl_rects))
 
 
-def patient_nodes(case: PatientCase, iso: np.ndarray, model: BeamModel | None = None) -> NodeSet:
+def patient_nodes(case: PatientCase, iso: np.ndarray, model: BeamModel | None = None,
+                  body_center_xz: tuple[float, float] = (0.0, 0.0)) -> NodeSet:
     """The case's node set, limited by the robot's workspace around its body."""
     model = model or BeamModel()
     return cyberknife_nodes(iso, case.n_beams_nodes, sad_mm=model.sad_mm, phase=case.node_phase,
-                            workspace=Workspace(case.spec.body_semi_axes_xz))
+                            workspace=Workspace(case.spec.body_semi_axes_xz,
+                                                center_xz=body_center_xz))
+
+
+def layout_of(name: str, case: PatientCase, phantom: Phantom, model: BeamModel | None = None
+              ) -> PatientLayout:
+    """The layout of a patient whose phantom is given (an imported CT), not built from a spec."""
+    iso = phantom.target_centroid
+    return PatientLayout(name, case, phantom, patient_nodes(case, iso, model,
+                                                            phantom.body_center_xz),
+                         iso, dose_rows(phantom))
 
 
 def patient_layout(name: str, *, model: BeamModel | None = None,
@@ -251,15 +329,17 @@ def patient_layout(name: str, *, model: BeamModel | None = None,
                          dose_rows(phantom))
 
 
-def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path = CACHE_DIR,
+def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path | None = None,
                  progress: bool = True, use_cache: bool = True,
-                 case: PatientCase | None = None) -> PatientData:
+                 case: PatientCase | None = None, layout: PatientLayout | None = None
+                 ) -> PatientData:
     """A patient with its dose matrix, from the cache or computed (and cached). ``case``
-    plans a patient outside :data:`PATIENTS` (tests use small, coarse ones)."""
+    plans a patient outside :data:`PATIENTS` (tests use small, coarse ones); ``layout`` one
+    whose phantom came from elsewhere (an imported CT: its content is part of the cache key)."""
     model = model or BeamModel()
-    lay = patient_layout(name, model=model, case=case)
+    lay = layout if layout is not None else patient_layout(name, model=model, case=case)
     voxel_index = lay.scoring.voxel_index
-    path = cache_dir / f"{name}-{_cache_key(lay.case, model, lay.nodes)}.npz"
+    path = dose_cache_path(lay, model, cache_dir)
     t0 = time.perf_counter()
     if use_cache and path.exists():
         dm, vi = _load_dose(path)
@@ -269,8 +349,9 @@ def load_patient(name: str, *, model: BeamModel | None = None, cache_dir: Path =
         dm = compute_dose(lay.phantom, lay.nodes, lay.isocenter, voxel_index, model, progress)
         if use_cache:
             _save_dose(path, dm, voxel_index)
+    digest = dose_file_hash(path) if use_cache else ""
     return PatientData(lay.name, lay.case, lay.phantom, lay.nodes, lay.isocenter, lay.scoring,
-                       dm, build_seconds=time.perf_counter() - t0)
+                       dm, build_seconds=time.perf_counter() - t0, dose_hash=digest or "")
 
 
 def beam_features(patient: PatientData) -> dict[str, np.ndarray]:
@@ -278,7 +359,7 @@ def beam_features(patient: PatientData) -> dict[str, np.ndarray]:
     each row weighted by the volume it stands for."""
     dm = patient.dose
     rows = patient.structure_rows()
-    names = ["Target", *OARS]
+    names = ["Target", *patient.oars]
     n_vox = dm.primary.shape[0]
     # Mt: rows x structures, each column a volume-weighted average over one structure
     Mt = np.zeros((n_vox, len(names)))
@@ -292,7 +373,12 @@ def beam_features(patient: PatientData) -> dict[str, np.ndarray]:
     return {n: means[k] for k, n in enumerate(names)}
 
 
-def patient_instance(patient: PatientData) -> Instance:
+def patient_instance(patient: PatientData, *, weights: dict[str, float] | None = None,
+                     spread_K: float = DEFAULT_K, source: dict | None = None) -> Instance:
+    """The patient as an instance file's content. ``weights``: a structure's weight in the
+    per-beam dose score (default 1); ``source``: where an imported patient came from (kept
+    under ``patient.source``, so that the plan-quality stage can import it again)."""
+    weights = weights or {}
     feats = beam_features(patient)
     n = patient.nodes.coords.shape[0]
     dose = {}
@@ -308,10 +394,11 @@ def patient_instance(patient: PatientData) -> Instance:
         "home": patient.nodes.home,
         "isocenter_mm": [float(v) for v in patient.isocenter],
         "coords_mm": [[float(v) for v in row] for row in patient.nodes.coords],
-        "structures": {"Target": {"role": "target", "weight": 1.0},
-                       **{o: {"role": "oar", "weight": 1.0} for o in OARS}},
+        "structures": {"Target": {"role": "target", "weight": weights.get("Target", 1.0)},
+                       **{o: {"role": "oar", "weight": weights.get(o, 1.0)}
+                          for o in patient.oars}},
         "dose": dose,
-        "spread_K": DEFAULT_K,
+        "spread_K": spread_K,
         "return_home": True,
         "clinical_order": patient.nodes.clinical_order,
         "patient": {"prescription_gy": spec.prescription_gy,
@@ -319,4 +406,6 @@ def patient_instance(patient: PatientData) -> Instance:
                     "tumor_radius_mm": spec.tumor_radius_mm, "ptv_margin_mm": spec.ptv_margin_mm,
                     "engine": ENGINE_VERSION, "dose_unit": "cGy per MU per beamlet"},
     }
+    if source is not None:
+        data["patient"]["source"] = source
     return Instance.from_dict(data, source=patient.name)

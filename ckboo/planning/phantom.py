@@ -115,6 +115,13 @@ class Phantom:
     masks: dict[str, np.ndarray]  # structure -> boolean (nx, ny, nz), overlaps allowed
     origin: np.ndarray
     spacing: float
+    # An imported patient's frame (:mod:`ckboo.planning.dicom_import`); a built phantom has none:
+    # the scored length is then ``spec.scan_half_length_mm`` either side of y = 0, the body is
+    # centred on x = z = 0, and the DICOM export makes up its own frame of reference.
+    scan_y_mm: tuple[float, float] | None = None
+    body_center_xz: tuple[float, float] = (0.0, 0.0)
+    frame_uid: str | None = None
+    patient_position: str = "HFS"
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -138,7 +145,11 @@ class Phantom:
     def in_scan(self) -> np.ndarray:
         """Voxels within the planning-CT length (any tissue)."""
         y = self.origin[1] + self.spacing * np.arange(self.shape[1])
-        inside = np.abs(y) <= self.spec.scan_half_length_mm
+        if self.scan_y_mm is None:
+            inside = np.abs(y) <= self.spec.scan_half_length_mm
+        else:
+            lo, hi = self.scan_y_mm
+            inside = (y >= lo - 1e-6) & (y <= hi + 1e-6)
         return np.broadcast_to(inside[None, :, None], self.shape)
 
     def volume_cc(self, name: str) -> float:

@@ -18,25 +18,29 @@ from ckboo.report.figures import method_color, save_figure  # noqa: E402
 
 
 def plot_dvh(pp: PatientPlans, out_dir: Path) -> Path:
+    """One panel per structure, each on its own dose axis (0 to the highest dose any plan gives
+    it): on the target's 0-75 Gy the organ curves, where the methods differ, crowd below 10 Gy."""
     ph_rows = pp.optimizer.rows_full
-    rx = pp.optimizer.rx
-    bins = np.linspace(0, 1.5 * rx, 301)
-    n = len(DVH_STRUCTURES)
+    structures = [s for s in DVH_STRUCTURES if s in ph_rows and ph_rows[s].size]
+    n = len(structures)
     cols = 4
-    fig, axes = plt.subplots(int(np.ceil(n / cols)), cols, figsize=(16, 7), sharex=True)
+    fig, axes = plt.subplots(int(np.ceil(n / cols)), cols, figsize=(16, 7), squeeze=False)
     full = pp.full_plan()
-    for ax, s in zip(axes.ravel(), DVH_STRUCTURES, strict=False):
+    for ax, s in zip(axes.ravel(), structures, strict=False):
+        top = max(float(p.dose_gy[ph_rows[s].rows].max()) for p in pp.plans.values())
+        bins = np.linspace(0, max(top, 1e-3) * 1.02, 301)
         for method, plan in pp.plans.items():
             label = f"Full plan ({method})" if method == full else method
             ax.plot(bins, dvh_curve(plan.dose_gy[ph_rows[s].rows], bins, ph_rows[s].volume), label=label,
                     color=method_color(method), lw=1.3,
                     ls="--" if method == full else "-")
-        ax.set(title=s, xlabel="dose (Gy)", ylabel="volume (%)", ylim=(0, 102))
+        ax.set(title=s, xlabel="dose (Gy)", ylabel="volume (%)", ylim=(0, 102), xlim=(0, bins[-1]))
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=8)
-    fig.suptitle(f"{pp.instance}: cumulative DVH, 25-beam plans vs the full plan")
+    fig.suptitle(f"{pp.instance}: cumulative DVH, 25-beam plans vs the full plan "
+                 "(each panel on its structure's own dose range)")
     fig.tight_layout()
     return save_figure(fig, output_file(out_dir, "dvh", pp.instance, suffix=".png"))
 
@@ -87,6 +91,8 @@ def plot_anatomy_beams(pp: PatientPlans, method: str, out_dir: Path) -> Path:
         extent = (*ext[a], *ext[b])
         ax.imshow(ph.density[sl].T, cmap="gray", origin="lower", extent=extent, vmin=0, vmax=1.7)
         for name, color in ANATOMY_COLORS.items():
+            if name not in ph.masks:
+                continue
             m = ph.masks[name][sl]
             if m.any():
                 ax.contour(m.T.astype(float), levels=[0.5], colors=[color], linewidths=1.0,

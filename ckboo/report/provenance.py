@@ -13,6 +13,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from ckboo.core.blas import blas_kernels
 from ckboo.core.paths import checkout_root
 
 PACKAGES = ("numpy", "scipy", "pandas", "torch", "ortools", "cvxpy", "clarabel", "networkx",
@@ -90,5 +91,7 @@ def run_info(*, command: str, seeds: Sequence[int], budgets: Mapping[str, Mappin
             "versions": versions,
             "cpu": {"model": cpu_model(), **cpu_identity(), "logical_cores": os.cpu_count(),
                     "platform": platform.platform()},
+            # the kernels the fluence optimization's sums ran on (ckboo/core/blas.py)
+            "blas": blas_kernels(),
             "wall_s": {k: round(v, 2) for k, v in wall_s.items()}, "exit_code": exit_code,
             "files": sorted(files), "python_executable": sys.executable}

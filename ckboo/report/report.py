@@ -392,7 +392,9 @@ def write_report(*, df: pd.DataFrame, t2: pd.DataFrame | None, checks: pd.DataFr
          f"Command: `{info['command']}` · seeds {', '.join(map(str, info['seeds']))} · {lim} · "
          + code_source(info)
          + f" · {info['cpu']['model']} ({info['cpu']['logical_cores']} logical cores) · "
-           f"total wall time {info['wall_s'].get('total', math.nan):.0f} s. Details: `run.json`.", "",
+           f"total wall time {info['wall_s'].get('total', math.nan):.0f} s. Details: `run.json`. "
+           "To turn the anatomy and robot paths in 3-D and hover over the DVHs: "
+           "[report.html](report.html) (offline).", "",
          "Our patients are phantoms with a pencil-beam dose engine, the paper's are CHUM CT cases "
          "planned in a clinical system, so absolute values differ; the comparisons meant to transfer "
          "are the reduction of treatment time against the clinical path and the objective against "

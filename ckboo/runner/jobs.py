@@ -31,7 +31,7 @@ from ckboo.core.instance import Instance
 from ckboo.core.registry import make_solver, resolved_parameters, solver_class
 from ckboo.core.solution import Solution, make_solution
 from ckboo.core.stop import Stop
-from ckboo.core.threads import set_job_threads
+from ckboo.core.threads import blas_limit, set_job_threads
 
 
 @cache
@@ -106,6 +106,8 @@ def execute(job: Job, threads: int | None = None) -> JobOutcome:
     """Run one job (the worker side). Constructing the solver (loading a checkpoint) is not
     timed; the solve is."""
     set_job_threads(threads)
+    if threads is not None:
+        blas_limit(threads)
     try:
         optimizes = solver_class(job.solver).optimizes
         solver = make_solver(job.solver, **dict(job.params))

@@ -46,7 +46,11 @@ def test_same_seed_same_numbers_and_clean_rerun(inst_dir, tmp_path, capsys):
     cols = ["instance", "method", "objective", "arm_distance_mm", "sequence"]
     pd.testing.assert_frame_equal(first[cols], second[cols])
     # no temp files left
-    assert sorted(p.name for p in out.iterdir()) == ["jobs", "report.md", "run.json", "table1.csv"]
+    import plotly
+
+    assert sorted(p.name for p in out.iterdir()) == [
+        "jobs", f"plotly-{plotly.__version__}.min.js", "report.html", "report.md", "run.json",
+        "table1.csv"]
 
 
 def test_unknown_names_are_clear_errors(inst_dir, tmp_path, capsys):

@@ -22,12 +22,14 @@ def test_files_read_back(exported, mini_patient):
     ds = {p.name: pydicom.dcmread(p) for p in paths}
     cts = sorted((d for n, d in ds.items() if n.startswith("CT.")), key=lambda d: d.SliceLocation)
     ph = mini_patient.phantom
-    assert len(cts) == int(ph.in_scan()[0, :, 0].sum())
+    # the CT covers the whole length the dose engine sees; RTSTRUCT and RTDOSE the scored one
+    assert len(cts) == ph.shape[1]
+    n_scored = int(ph.in_scan()[0, :, 0].sum())
     assert {d.Modality for d in ds.values()} == {"CT", "RTSTRUCT", "RTPLAN", "RTDOSE"}
     assert len({d.FrameOfReferenceUID for d in ds.values()}) == 1
-    # CT: HU from density; a lung voxel reads about -750
+    # CT: HU through the calibration curve: soft tissue 0, lung -750, outside the body -1024
     hu = np.stack([c.pixel_array for c in cts]).astype(float) * float(cts[0].RescaleSlope)
-    assert hu.min() >= -1000 and np.isclose(np.percentile(hu, 50), 0, atol=1000)
+    assert hu.min() == -1024 and {0, -750} <= set(np.unique(hu).tolist())
     # RTPLAN: the beams in delivery order with their MU per fraction
     rtp = ds["RTPLAN.dcm"]
     assert [b.BeamName for b in rtp.BeamSequence] == ["node 5", "node 1", "node 3"]
@@ -43,7 +45,7 @@ def test_files_read_back(exported, mini_patient):
     # RTDOSE: the course dose, same grid as the CT
     rtd = ds["RTDOSE.dcm"]
     dose = rtd.pixel_array * float(rtd.DoseGridScaling)
-    assert dose.shape == (len(cts), cts[0].Rows, cts[0].Columns)
+    assert dose.shape == (n_scored, cts[0].Rows, cts[0].Columns)
     assert dose.max() == pytest.approx(plan.dose_gy.max(), rel=1e-6)
     assert [r.ROIName for r in ds["RTSTRUCT.dcm"].StructureSetROISequence] == list(EXPORTED)
 

@@ -181,3 +181,22 @@ def test_clarabel_working_set_keeps_omitted_hard_limits(mini_patient):
     dose = mini_patient.dose.dose(x, cols) / 100.0
     assert float(dose[target].max()) <= limit * (1 + 1e-5)
     assert capped.last_objective >= free.last_objective
+
+
+def test_voxel_sample_is_even_and_stable():
+    """About k voxels, spread through the structure, and one voxel more or less changes at most
+    one sampled voxel (what keeps an imported copy of a patient on the same plan), unless the
+    count crosses a step of the lattice (here 31 steps of 1,000: at 31,000 and 29,000)."""
+    from ckboo.planning.fmo import _sample
+
+    shape = (60, 80, 50)
+    rng = np.random.default_rng(0)
+    voxels = np.sort(rng.choice(np.prod(shape), 30_500, replace=False))
+    picked = voxels[_sample(voxels, 1000, shape)]
+    assert 600 <= picked.size <= 1400
+    i = np.unravel_index(picked, shape)[0]
+    assert np.histogram(i, bins=6, range=(0, 60))[0].min() > 0.6 * picked.size / 6  # even in x
+    fewer = np.delete(voxels, 12_345)
+    again = fewer[_sample(fewer, 1000, shape)]
+    assert len(np.setxor1d(picked, again)) <= 1
+    assert _sample(voxels[:500], 1000, shape).size == 500  # small structures: every voxel
