@@ -101,7 +101,9 @@ def patient_sources(items: Sequence[LoadedInstance], *, progress: bool = True,
 def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Path, *,
                  progress: bool = True, store: PlanStore | None = None,
                  pool: PlanPool | None = None,
-                 prepared: Mapping[str, pq.PatientSource] | None = None) -> PlanQuality:
+                 prepared: Mapping[str, pq.PatientSource] | None = None,
+                 sources: tuple[dict[str, pq.PatientSource], dict[str, str]] | None = None
+                 ) -> PlanQuality:
     """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
     MU of each plan (for the treatment time), one error per failed patient, the figures. Plans
     optimized before on the same dose matrix are read back from ``store``; with a ``pool``
@@ -112,11 +114,12 @@ def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Pa
     for job, out in result.pairs():
         if out.solution is not None and out.solution.sequence is not None:
             by_instance.setdefault(job.instance.name, {})[job.method] = list(out.solution.sequence)
-    sources, errors = patient_sources(items, progress=progress, prepared=prepared)
-    sources = {n: s for n, s in sources.items() if by_instance.get(n)}
+    found, errors = sources or patient_sources(items, progress=progress, prepared=prepared)
+    errors = dict(errors)
+    sources_used = {n: s for n, s in found.items() if by_instance.get(n)}
     if pool is not None and store is not None:
-        errors.update(pool.optimize(sources, by_instance, out_dir, progress=progress))
-    for name, src in sources.items():
+        errors.update(pool.optimize(sources_used, by_instance, out_dir, progress=progress))
+    for name, src in sources_used.items():
         if name in errors:
             continue
         try:
@@ -181,9 +184,8 @@ def import_dicom_patients(requests: Sequence[DicomPatient], out_dir: Path, *,
             errors.append(f"{req.folder}: a second patient named {name!r}; give --name")
             continue
         path = save_instance(imp.instance, out_dir / "patients" / f"{safe_component(name)}.json")
-        src = pq.PatientSource(name, dicom=dict(imp.instance.extra["patient"]["source"]),
-                               progress=progress)
-        src._cached = (imp.patient, imp.constraints)
+        src = pq.PatientSource.loaded(name, dict(imp.instance.extra["patient"]["source"]),
+                                      imp.patient, imp.constraints, progress=progress)
         paths.append(path)
         sources[name] = src
         warnings += [f"{name}: {w}" for w in imp.image.warnings]
@@ -250,11 +252,11 @@ def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...
     plans = PlanStore(out)
     if fresh and (n := store.clear() + plans.clear()):
         warnings.append(f"--fresh: removed {n} stored job(s) and plan(s)")
-    pool = None
+    pool = sources = None
     if fmo:  # the dose matrices build beside the solving, in the cores its jobs leave
         pool = PlanPool(fmo_workers, busy=0 if scheduler else workers)
-        sources, _ = patient_sources(items, progress=progress, prepared=prepared)
-        pool.start_dose_builds(sources)
+        sources = patient_sources(items, progress=progress, prepared=prepared)
+        pool.start_dose_builds(sources[0])
     try:
         result, executor, jobs = _solve(items, specs, seeds, store, workers=workers,
                                         scheduler=scheduler, threads=threads,
@@ -264,7 +266,7 @@ def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...
         if fmo:
             t0 = time.perf_counter()
             pq_result = plan_quality(result, items, out, progress=progress, store=plans,
-                                     pool=pool, prepared=prepared)
+                                     pool=pool, prepared=prepared, sources=sources)
             wall["plan_quality"] = time.perf_counter() - t0
     except BaseException:  # Ctrl-C or a failure: the workers stop now, not after their builds
         if pool is not None:

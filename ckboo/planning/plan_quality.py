@@ -79,6 +79,13 @@ class PatientSource:
                     image.protocol, options.structures.limits))
         return self._cached
 
+    @classmethod
+    def loaded(cls, name: str, dicom: dict | None, layout: PatientLayout,
+               constraints: tuple[Constraint, ...], progress: bool = True) -> PatientSource:
+        """A source whose patient is already read (a folder just imported): not read again
+        in this process."""
+        return cls(name, dicom=dicom, progress=progress, _cached=(layout, constraints))
+
     def layout(self) -> PatientLayout:
         return self._load()[0]
 
