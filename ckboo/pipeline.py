@@ -101,20 +101,20 @@ def patient_sources(items: Sequence[LoadedInstance], *, progress: bool = True,
 def plan_quality(result: RunResult, items: Sequence[LoadedInstance], out_dir: Path, *,
                  progress: bool = True, store: PlanStore | None = None,
                  pool: PlanPool | None = None,
-                 prepared: Mapping[str, pq.PatientSource] | None = None,
                  sources: tuple[dict[str, pq.PatientSource], dict[str, str]] | None = None
                  ) -> PlanQuality:
     """FMO for every method's beams on the patient instances: Table 2, the clinical check, the
     MU of each plan (for the treatment time), one error per failed patient, the figures. Plans
     optimized before on the same dose matrix are read back from ``store``; with a ``pool``
-    the patients' plans are optimized in its worker processes first."""
+    the patients' plans are optimized in its worker processes first. ``sources``: the
+    patients as :func:`patient_sources` gives them (default: made from ``items``)."""
     t2, checks, figures, views = [], [], [], []
     mu: dict[tuple[str, str], float] = {}
     by_instance: dict[str, dict[str, list[int]]] = {}
     for job, out in result.pairs():
         if out.solution is not None and out.solution.sequence is not None:
             by_instance.setdefault(job.instance.name, {})[job.method] = list(out.solution.sequence)
-    found, errors = sources or patient_sources(items, progress=progress, prepared=prepared)
+    found, errors = sources or patient_sources(items, progress=progress)
     errors = dict(errors)
     sources_used = {n: s for n, s in found.items() if by_instance.get(n)}
     if pool is not None and store is not None:
@@ -266,7 +266,7 @@ def _reproduce(paths: list[Path], specs: list[SolverSpec], seeds: tuple[int, ...
         if fmo:
             t0 = time.perf_counter()
             pq_result = plan_quality(result, items, out, progress=progress, store=plans,
-                                     pool=pool, prepared=prepared, sources=sources)
+                                     pool=pool, sources=sources)
             wall["plan_quality"] = time.perf_counter() - t0
     except BaseException:  # Ctrl-C or a failure: the workers stop now, not after their builds
         if pool is not None:

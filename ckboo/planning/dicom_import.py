@@ -577,7 +577,7 @@ def read_dicom(folder: str | Path, options: ImportOptions | None = None) -> Impo
     geometry, positions = _slice_geometry(cts, warnings)
     _check_size(folder, geometry, len(cts))
     cts, s, step = _sorted_slices(folder, cts, positions)
-    grid = _grid(geometry, positions[0] if len(positions) else np.zeros(3), s, options.grid_mm)
+    grid = _grid(geometry, positions[0], s, options.grid_mm)  # in-plane: any slice's position
     n_grid = int(np.prod(grid.shape))
     if n_grid > MAX_GRID_VOXELS:
         raise DicomImportError(f"{folder}: the CT spans {grid.shape[0]} x {grid.shape[1]} x "

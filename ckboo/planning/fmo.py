@@ -431,6 +431,10 @@ class FluenceOptimizer:
             raise ValueError(f"{patient.name}: the dose matrix is not {self.patient.name}'s")
         self.patient = patient
 
+    @property
+    def has_dose(self) -> bool:
+        return getattr(self.patient, "dose", None) is not None
+
     def _dose(self):
         dm = getattr(self.patient, "dose", None)
         if dm is None:

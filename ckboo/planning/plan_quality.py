@@ -146,26 +146,31 @@ def plan_patient(source: PatientSource | str, sequences: dict[str, list[int]],
     plans: dict[str, Plan] = {}
     by_beams: dict[frozenset[int], Plan] = {}  # FMO depends on the beam set, not the order
     solved = 0
+
+    def stored(seq: list[int]) -> tuple[str | None, Plan | None]:
+        """The plan's key in the store (None when it cannot be keyed yet) and the stored plan."""
+        if store is None or not dose_hash:
+            return None, None
+        key = plan_key(dose_hash, seq, opt)
+        record = store.load(key)
+        return key, opt.plan_from_record(record, seq) if record else None
+
     for method, seq in tqdm(sequences.items(), desc=f"FMO {src.name}", unit="plan",
                             disable=not progress, leave=False, file=sys.stderr):
         beams = frozenset(seq)
         if beams not in by_beams:
-            key = plan_key(dose_hash, list(seq), opt) if dose_hash else None
-            record = store.load(key) if store is not None and key else None
-            plan = opt.plan_from_record(record, list(seq)) if record else None
+            key, plan = stored(list(seq))
+            if plan is None and not opt.has_dose:
+                # a matrix built just now has a hash now: another process may have stored it
+                data = src.data(layout)
+                opt.with_dose(data)
+                dose_hash = data.dose_hash or dose_hash
+                key, plan = stored(list(seq))
             if plan is None:
-                if not hasattr(opt.patient, "dose"):
-                    data = src.data(layout)
-                    opt.with_dose(data)
-                    dose_hash = data.dose_hash or dose_hash
-                    key = plan_key(dose_hash, list(seq), opt) if dose_hash else None
-                    record = store.load(key) if store is not None and key else None
-                    plan = opt.plan_from_record(record, list(seq)) if record else None
-                if plan is None:
-                    plan = opt.solve(list(seq))
-                    solved += 1
-                    if store is not None and key:
-                        store.save(key, opt.plan_record(plan))
+                plan = opt.solve(list(seq))
+                solved += 1
+                if store is not None and key:
+                    store.save(key, opt.plan_record(plan))
             by_beams[beams] = plan
         plans[method] = replace(by_beams[beams], beams=list(seq))
     return PatientPlans(src.name, plans, opt, solved)
