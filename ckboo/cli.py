@@ -469,6 +469,31 @@ def _train_dqn(argv: list[str], prog: str) -> int:
     return train_dqn.main(argv, prog=prog)
 
 
+def convert_checkpoint(argv: list[str], prog: str = "ckboo convert-checkpoint") -> int:
+    from ckboo.core.checkpoint_file import CheckpointError, convert_legacy
+
+    p = argparse.ArgumentParser(prog=prog, description=(
+        "Rewrite an old pickled checkpoint (format ckboo-dqn/2) as tensors and JSON only. "
+        "Reading the old file runs its pickle, which can execute any code: convert only a file "
+        "whose origin you trust."))
+    p.add_argument("src", type=Path, help="the old checkpoint")
+    p.add_argument("dst", type=Path, help="the new checkpoint to write")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="required: you trust the file enough to let it run code once")
+    args = p.parse_args(argv)
+    if not args.trust_pickle:
+        print(f"{prog}: error: reading {args.src} runs its pickle; pass --trust-pickle if you "
+              "trust where it came from", file=sys.stderr)
+        return EXIT_BAD_USAGE
+    try:
+        out = convert_legacy(args.src, args.dst)
+    except CheckpointError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {out}")
+    return 0
+
+
 TRAINERS = {"dqn": _train_dqn}  # the learned solvers' training programs
 
 
@@ -491,6 +516,8 @@ COMMANDS: dict[str, tuple[str, Callable[..., int]]] = {
     "import-dicom": ("import a patient from a DICOM CT + RTSTRUCT folder", import_dicom),
     "export-dicom": ("export a plan on a phantom patient as DICOM-RT", export_dicom),
     "train": ("train a learned solver (dqn)", train),
+    "convert-checkpoint": ("rewrite a trusted old pickled checkpoint as tensors and JSON only",
+                           convert_checkpoint),
     "generate": ("write the validation, test or generalization instance sets", generate),
     "patients": ("build the phantom patients' dose matrices and instance files", patients),
 }

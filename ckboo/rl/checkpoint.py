@@ -1,50 +1,44 @@
-"""Checkpoints of the Q-network: written atomically, validated on load."""
+"""Checkpoints of the Q-network, in the safe container of :mod:`ckboo.core.checkpoint_file`
+(tensors and JSON only: opening one cannot run code), written atomically, validated on load."""
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
-import torch
-
-from ckboo.core.atomic import write_bytes_atomic
+from ckboo.core.checkpoint_file import (
+    CheckpointError,
+    load_checkpoint_file,
+    save_checkpoint_file,
+)
 from ckboo.rl.model import ModelConfig, QNetwork
 
-FORMAT = "ckboo-dqn/2"  # /2: per-instance normalized inputs (ckboo.rl.env); /1 nets do not load
+KIND = "dqn"
+INPUTS = 2  # per-instance normalized inputs (ckboo.rl.env); nets of other input versions do not load
 
-
-class CheckpointError(ValueError):
-    pass
+__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
 
 
 def save_checkpoint(path: str | Path, net: QNetwork, **extra) -> Path:
-    buf = io.BytesIO()
-    torch.save({"format": FORMAT, "model_config": net.cfg.as_dict(),
-                "state_dict": net.state_dict(), **extra}, buf)
-    return write_bytes_atomic(path, buf.getvalue())
+    return save_checkpoint_file(path, KIND, {**net.cfg.as_dict(), "inputs": INPUTS},
+                                net.state_dict(), extra)
 
 
 def load_checkpoint(path: str | Path) -> tuple[QNetwork, dict]:
     p = Path(path)
+    data = load_checkpoint_file(p, KIND)
+    cfg_dict = dict(data.config)
+    if cfg_dict.pop("inputs", None) != INPUTS:
+        raise CheckpointError(f"{p}: field 'config.inputs': expected {INPUTS} (this network reads "
+                              f"another version of the inputs)")
     try:
-        blob = torch.load(p, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise CheckpointError(f"{p}: no such checkpoint file") from None
-    except Exception as exc:
-        raise CheckpointError(f"{p}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise CheckpointError(f"{p}: field 'format': expected {FORMAT!r} (value: {got!r})")
-    try:
-        cfg_dict = dict(blob["model_config"])
         cfg_dict["hidden"] = tuple(cfg_dict["hidden"])
         cfg = ModelConfig(**cfg_dict)
     except (KeyError, TypeError) as exc:
-        raise CheckpointError(f"{p}: field 'model_config': invalid ({exc})") from None
+        raise CheckpointError(f"{p}: field 'config': invalid ({exc})") from None
     net = QNetwork(cfg)
     try:
-        net.load_state_dict(blob["state_dict"])
-    except (KeyError, RuntimeError) as exc:
-        raise CheckpointError(f"{p}: field 'state_dict' does not match the model: {exc}") from None
+        net.load_state_dict(data.tensors)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{p}: field 'tensors' does not match the model: {exc}") from None
     net.eval()
-    return net, {k: v for k, v in blob.items() if k not in ("state_dict",)}
+    return net, {"model_config": cfg.as_dict(), **data.meta}

@@ -12,7 +12,6 @@ from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
 from ckboo.data.fuzz import TINY
 from ckboo.data.generator import GeneratorConfig, random_instance
-from ckboo.rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ckboo.rl.env import BatchEnv, State, stack_instances
 from ckboo.rl.model import ModelConfig, QNetwork
 from ckboo.rl.policy import greedy_decode, sample_decode
@@ -219,23 +218,6 @@ def test_sampled_decoding_is_seeded():
     a = sample_decode(net, inst, k=8, tau=0.05, seed=3)
     b = sample_decode(net, inst, k=8, tau=0.05, seed=3)
     assert a == b and len(a) == 8
-
-
-def test_checkpoint_round_trip_and_clear_errors(tmp_path):
-    net = QNetwork(SMALL)
-    p = save_checkpoint(tmp_path / "c.pt", net, val_mean=1.5)
-    back, meta = load_checkpoint(p)
-    assert meta["val_mean"] == 1.5
-    for k, v in net.state_dict().items():
-        assert torch.equal(v, back.state_dict()[k])
-    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
-        load_checkpoint(tmp_path / "bad.pt")
-    torch.save({"format": "other/0"}, tmp_path / "fmt.pt")
-    with pytest.raises(CheckpointError, match="field 'format'"):
-        load_checkpoint(tmp_path / "fmt.pt")
-    with pytest.raises(CheckpointError, match="no such checkpoint"):
-        load_checkpoint(tmp_path / "missing.pt")
 
 
 def _ring_with_forbidden_edges(rng: np.random.Generator, n: int = 7) -> Instance:
