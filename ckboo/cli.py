@@ -411,7 +411,9 @@ def generate(argv: list[str], prog: str = "ckboo generate") -> int:
     p = argparse.ArgumentParser(prog=prog, description="Write a fixed instance set: validation or "
                                 "test (the paper's distribution, seeded), or the held-out "
                                 "generalization families. The shipped sets regenerate bit for bit.")
-    p.add_argument("--set", choices=["validation", "test", "generalization"], required=True)
+    p.add_argument("--set", choices=["validation", "test", "generalization", "nco-held-out"],
+                   required=True, help="nco-held-out: the nco solver's held-out families "
+                   "(instances/generalization) and the scale sets (instances/scale)")
     p.add_argument("--out", type=Path, default=None,
                    help=f"output folder (generalization: default {GENERALIZATION_DIR})")
     p.add_argument("--size", type=_int_in(1, 100_000), default=None,
@@ -424,6 +426,13 @@ def generate(argv: list[str], prog: str = "ckboo generate") -> int:
     p.add_argument("--n-beams", type=_int_in(1, MAX_NODES - 2), default=25,
                    help="validation/test: beams to select, 1 to nodes - 1 (default 25)")
     a = p.parse_args(argv)
+    if a.set == "nco-held-out":
+        from ckboo.data.nco_family import NCO_HELD_OUT_DIR, SCALE_DIR, write_nco_sets
+
+        held, scale = (a.out / "generalization", a.out / "scale") if a.out else (NCO_HELD_OUT_DIR, SCALE_DIR)
+        paths = write_nco_sets(held, scale)
+        print(f"wrote {len(paths)} instances to {held} and {scale}")
+        return 0
     if a.set == "generalization":
         out = a.out or GENERALIZATION_DIR
         paths = write_generalization_suite(out, a.size or FAMILY_SIZE)

@@ -58,6 +58,7 @@ from ckboo.planning.nodes import cap_directions
 NCO_OARS = (*OARS, "Chest Wall")
 POOL_ALIAS = {"Chest Wall": "Ribs"}  # an OAR the phantoms do not contour: features from this one
 NCO_HELD_OUT_DIR = INSTANCES_DIR / "generalization"
+SCALE_DIR = INSTANCES_DIR / "scale"
 NCO_HELD_OUT_SEED = 6_000_000  # + 10,000 per family: apart from every other set's seeds
 SCALE_SEED = 7_000_000  # scale-validation: + 0..; scale-test: + 100,000 + 0..
 NCO_TRAIN_SEED = 8_000_000  # the label sweep's draws: + 0, 1, 2, ...
@@ -343,12 +344,14 @@ def scale_instances(which: str) -> list[Instance]:
     return out
 
 
-def write_nco_sets(out_dir: Path = NCO_HELD_OUT_DIR) -> list[Path]:
-    """The held-out families and the scale sets, one folder each under ``out_dir``."""
+def write_nco_sets(held_out_dir: Path = NCO_HELD_OUT_DIR, scale_dir: Path = SCALE_DIR) -> list[Path]:
+    """The held-out families (one folder each under ``held_out_dir``) and the scale sets (under
+    ``scale_dir``)."""
     paths = []
-    groups = [(f.name, lambda f=f: nco_held_out_instances(f.name)) for f in NCO_HELD_OUT]
-    groups += [(s, lambda s=s: scale_instances(s)) for s in SCALE_SETS]
-    for name, make in tqdm(groups, desc="nco held-out sets", unit="set"):
+    groups = [(Path(held_out_dir) / f.name, lambda f=f: nco_held_out_instances(f.name))
+              for f in NCO_HELD_OUT]
+    groups += [(Path(scale_dir) / s, lambda s=s: scale_instances(s)) for s in SCALE_SETS]
+    for folder, make in tqdm(groups, desc="nco held-out sets", unit="set"):
         for inst in make():
-            paths.append(save_instance(inst, Path(out_dir) / name / f"{inst.name}.json"))
+            paths.append(save_instance(inst, folder / f"{inst.name}.json"))
     return paths
