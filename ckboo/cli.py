@@ -503,7 +503,13 @@ def convert_checkpoint(argv: list[str], prog: str = "ckboo convert-checkpoint") 
     return 0
 
 
-TRAINERS = {"dqn": _train_dqn}  # the learned solvers' training programs
+def _train_nco(argv: list[str], prog: str) -> int:
+    from ckboo.training import train_nco
+
+    return train_nco.main(argv, prog=prog)
+
+
+TRAINERS = {"dqn": _train_dqn, "nco": _train_nco}  # the learned solvers' training programs
 
 
 def train(argv: list[str], prog: str = "ckboo train") -> int:
@@ -524,7 +530,7 @@ COMMANDS: dict[str, tuple[str, Callable[..., int]]] = {
                 compare),
     "import-dicom": ("import a patient from a DICOM CT + RTSTRUCT folder", import_dicom),
     "export-dicom": ("export a plan on a phantom patient as DICOM-RT", export_dicom),
-    "train": ("train a learned solver (dqn)", train),
+    "train": ("train a learned solver (dqn, nco)", train),
     "convert-checkpoint": ("rewrite a trusted old pickled checkpoint as tensors and JSON only",
                            convert_checkpoint),
     "generate": ("write the validation, test or generalization instance sets", generate),

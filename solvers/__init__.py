@@ -6,7 +6,7 @@ worker process (local or Dask) that imports ``solvers`` registers them too."""
 import importlib
 import os
 
-from solvers import clinical, cpsat, dqn, heuristic, heuristic_ls, ils, random_sampling, routing  # noqa: F401  (registration)
+from solvers import clinical, cpsat, dqn, heuristic, heuristic_ls, ils, nco, random_sampling, routing  # noqa: F401  (registration)
 
 PLUGINS_ENV = "CKBOO_PLUGINS"
 

@@ -16,7 +16,6 @@ lies outside (report.md lists them).
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import time
 from functools import lru_cache
 from importlib import resources
@@ -25,13 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from ckboo.core.instance import FORMAT, Instance
+from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
-from ckboo.core.registry import Solver, SolverParameterError, checked_float, checked_int, register
+from ckboo.core.registry import SolverParameterError, checked_float, checked_int, register
 from ckboo.core.solution import Solution, make_solution
 from ckboo.core.stop import NO_LIMIT, Stop
 from ckboo.core.threads import torch_threads
-from solvers.heuristic import NearestNHeuristic
+from solvers.checkpointed import CheckpointSolver, dead_end, decode_timed_out, warm_up_instance
 from solvers.heuristic_ls import SEARCH_STOP
 from solvers.local_search import best_order, polish
 
@@ -45,16 +44,6 @@ def _checkpoint_path(checkpoint: str | Path | None) -> str:
     return str(DEFAULT_CHECKPOINT if checkpoint is None else checkpoint)
 
 
-def _warm_up_instance() -> Instance:
-    """Eight beam nodes on a ring and home above it: the smallest instance worth one rollout."""
-    ring = [[800.0 * np.cos(a), 800.0 * np.sin(a), 0.0] for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
-    return Instance.from_dict({
-        "format": FORMAT, "name": "warm-up", "n_beams": 3, "home": 0, "isocenter_mm": [0.0, 0.0, 0.0],
-        "coords_mm": [[0.0, 0.0, 800.0], *ring], "spread_K": 0.002, "return_home": True,
-        "structures": {"PTV": {"role": "target", "weight": 1.0}, "OAR": {"role": "oar", "weight": 1.0}},
-        "dose": {"PTV": [0.0] + [1.0] * 8, "OAR": [0.0] + [0.1 * (k + 1) for k in range(8)]}})
-
-
 @lru_cache(maxsize=4)
 def _loaded(path: str):
     """(network, training-domain ranges) of a checkpoint, loaded once per process, then run
@@ -66,7 +55,7 @@ def _loaded(path: str):
 
     net, meta = load_checkpoint(path)
     with torch_threads(INFERENCE_THREADS):
-        greedy_decode(net, [_warm_up_instance()])
+        greedy_decode(net, [warm_up_instance()])
     return net, meta.get("domain") or {}
 
 
@@ -84,29 +73,7 @@ def domain_warnings(instance: Instance, checkpoint: str) -> list[str]:
     return outside(instance, ranges)
 
 
-@lru_cache(maxsize=4)
-def _file_sha256(path: str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 INFERENCE_THREADS = 1
-
-
-def _dead_end(instance: Instance, solver: str, t0: float, seed: int, why: str) -> Solution:
-    """Decoding hit a forbidden-edge dead end: infeasible if the backtracking search proves
-    that no path exists, unknown otherwise."""
-    proof = NearestNHeuristic().solve(instance, Stop(time_limit_s=5.0), seed=seed)
-    status = "infeasible" if proof.status == "infeasible" else "unknown"
-    reason = proof.extras.get("reason", why) if status == "infeasible" else why
-    return make_solution(instance, solver, None, status=status,
-                         wall_time_s=time.perf_counter() - t0, seed=seed, extras={"reason": reason})
-
-
-def _decode_timed_out(instance: Instance, solver: str, t0: float, seed: int,
-                      exc: Exception) -> Solution:
-    """The wall limit passed while decoding: no solution, and the row says why."""
-    return make_solution(instance, solver, None, status="unknown", wall_time_s=time.perf_counter() - t0,
-                         seed=seed, extras={"reason": str(exc), "stopped_by": "time"})
 
 
 def _extras(instance: Instance, checkpoint_path: str, **extras: Any) -> dict[str, Any]:
@@ -114,15 +81,8 @@ def _extras(instance: Instance, checkpoint_path: str, **extras: Any) -> dict[str
     return {**extras, "warnings": warnings} if warnings else extras
 
 
-class _CheckpointSolver(Solver):
-    checkpoint: str
-
-    def fingerprint(self) -> dict[str, Any]:
-        return {"checkpoint_sha256": _file_sha256(self.checkpoint)}
-
-
 @register
-class DqnGreedy(_CheckpointSolver):
+class DqnGreedy(CheckpointSolver):
     """The paper's DQN: one greedy rollout (no budget to spend; a wall limit is checked after
     every decoding step, and a decode it cuts short gives status ``unknown``).
 
@@ -188,7 +148,7 @@ class DqnGreedy(_CheckpointSolver):
                 if seqs is None:
                     seq, backtracks = greedy_or_backtrack(net, instance, deadline)
                     if seq is None:
-                        return _dead_end(instance, self.name, t0, seed,
+                        return dead_end(instance, self.name, t0, seed,
                                          "greedy decoding ran into a forbidden-edge dead end and "
                                          f"backtracking found no path within its budget ({backtracks} "
                                          "backtracks)")
@@ -196,7 +156,7 @@ class DqnGreedy(_CheckpointSolver):
                     if backtracks:
                         extras["backtracks"] = backtracks
         except DecodeTimeout as exc:
-            return _decode_timed_out(instance, self.name, t0, seed, exc)
+            return decode_timed_out(instance, self.name, t0, seed, exc)
         if self.reorder:
             extras["rollout_objective"] = evaluate(instance, seqs[0]).total
             extras["rollout_sequence"] = " ".join(map(str, seqs[0]))
@@ -213,7 +173,7 @@ class DqnGreedy(_CheckpointSolver):
 
 
 @register
-class DqnSearch(_CheckpointSolver):
+class DqnSearch(CheckpointSolver):
     """Best of ``k`` rollouts (the greedy one and k - 1 Boltzmann samples in one batch),
     then the ILS polish on the best, until the stop says so. Default budget: 100 kicks without
     improvement or 2,000 in all (work, so the result depends on the seed, not the machine),
@@ -247,9 +207,9 @@ class DqnSearch(_CheckpointSolver):
             with torch_threads(INFERENCE_THREADS):
                 seqs = sample_decode(net, instance, self.k, self.tau, seed, deadline=tracker.deadline)
         except DecodeTimeout as exc:
-            return _decode_timed_out(instance, self.name, t0, seed, exc)
+            return decode_timed_out(instance, self.name, t0, seed, exc)
         except ValueError as exc:
-            return _dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
+            return dead_end(instance, self.name, t0, seed, f"rollouts: {exc}")
         best = min(seqs, key=lambda s: evaluate(instance, s).total)
         rollout_obj = evaluate(instance, best).total
         seq, stats = polish(instance, best, tracker, seed=seed)

@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from ckboo.core.instance import Instance
+from ckboo.core.scales import Scales, instance_scales
 
 
 @dataclass
@@ -76,29 +77,6 @@ class InstanceTensors:
     @property
     def n(self) -> int:
         return int(self.dist.shape[1])
-
-
-@dataclass(frozen=True)
-class Scales:
-    """What a typical step costs on an instance, term by term (objective units)."""
-
-    leg: float  # median distance from a beam node to its nearest neighbour
-    dose: float  # median beam score
-    spread: float  # median spread penalty against the nearest neighbour
-
-    @property
-    def step(self) -> float:
-        """sigma: the unit of every cost the network sees."""
-        return self.leg + self.dose + self.spread
-
-
-def instance_scales(inst: Instance) -> Scales:
-    b = inst.beam_nodes
-    d = inst.dist[np.ix_(b, b)].copy()
-    np.fill_diagonal(d, np.inf)
-    score = inst.beam_score[b]
-    return Scales(leg=float(np.median(d.min(axis=1))), dose=float(np.median(score)),
-                  spread=float(np.median(inst.spread[np.ix_(b, b)].max(axis=1))))
 
 
 def _log_ratio(x: np.ndarray | float, ref: float, lim: float) -> np.ndarray:

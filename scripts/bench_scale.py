@@ -1,0 +1,108 @@
+"""Where learning must pay: equal wall time at 1,000 and 2,000 nodes (a wall-clock timing study,
+labelled so; the suite's results are decided by work budgets elsewhere).
+
+    python scripts/best_known.py --set scale/scale-validation     # references first (and -test,
+    python scripts/best_known.py --set generalization/M-2000      #  and the 2,000-node family)
+    python scripts/bench_scale.py --sets scale-validation         # what settings are chosen on
+    python scripts/bench_scale.py --sets scale-test,M-2000        # measured once, when final
+
+``nco-search``, ``heuristic-ls``, ``dqn-search`` and ``ils`` get the same wall limits (1, 3 and
+10 s), one thread each, one job at a time (nothing beside it). A row with no answer within its
+budget counts as a loss: its gap is shown as missing and counted in ``answered``. Writes
+``results/bench/scale_study.csv`` (rows of the sets run replace their old rows) and
+``scale_study.png`` (mean gap to the best known against the budget, per set).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from ckboo.core.paths import INSTANCES_DIR  # noqa: E402
+from ckboo.core.stop import Stop  # noqa: E402
+from ckboo.runner.bench import merge_groups  # noqa: E402
+from ckboo.runner.run import SolverSpec, instance_files, load_all, make_jobs, run_jobs  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BENCH = REPO_ROOT / "results" / "bench"
+SETS = {"scale-validation": INSTANCES_DIR / "scale" / "scale-validation",
+        "scale-test": INSTANCES_DIR / "scale" / "scale-test",
+        "M-2000": INSTANCES_DIR / "generalization" / "M-2000"}
+BUDGETS_S = (1.0, 3.0, 10.0)
+METHODS = ("nco-search", "heuristic-ls", "dqn-search", "ils")
+
+
+def run_set(name: str) -> pd.DataFrame:
+    folder = SETS[name]
+    bk_file = folder / "best_known.csv"
+    if not bk_file.is_file():
+        raise SystemExit(f"{bk_file}: no best known yet; run scripts/best_known.py --set "
+                         f"{folder.relative_to(INSTANCES_DIR)} first")
+    best = pd.read_csv(bk_file).set_index("instance")["objective"]
+    items = load_all(instance_files(str(folder)))
+    specs = [SolverSpec(m, {}, stops=tuple(Stop(time_limit_s=b) for b in BUDGETS_S), label=m)
+             for m in METHODS]
+    jobs = make_jobs(items, specs, [0])
+    res = run_jobs(jobs, BENCH / "scale", workers=1, threads=1, desc=f"scale study ({name})")
+    rows = []
+    for job, out in res.pairs():
+        sol = out.solution
+        obj = sol.objective if sol is not None and sol.sequence is not None else np.nan
+        rows.append({"set": name, "instance": job.instance.name, "method": job.solver,
+                     "budget_s": job.stop.time_limit_s, "objective": obj,
+                     "gap_pct": 100 * (obj / best[job.instance.name] - 1),
+                     "exec_time_s": out.exec_time_s, "cpu": platform.processor() or platform.machine()})
+    return pd.DataFrame(rows)
+
+
+def summarize(t: pd.DataFrame) -> pd.DataFrame:
+    g = t.groupby(["set", "method", "budget_s"])
+    return pd.DataFrame({"mean_objective": g["objective"].mean(), "mean_gap_pct": g["gap_pct"].mean(),
+                         "answered": g["objective"].count(), "instances": g["instance"].count()}
+                        ).reset_index()
+
+
+def plot(summary: pd.DataFrame, path: Path) -> None:
+    sets = list(dict.fromkeys(summary["set"]))
+    fig, axes = plt.subplots(1, len(sets), figsize=(4.5 * len(sets), 3.6), squeeze=False)
+    for ax, s in zip(axes[0], sets, strict=True):
+        for m in METHODS:
+            r = summary[(summary.set == s) & (summary.method == m)].sort_values("budget_s")
+            if len(r):
+                ax.plot(r["budget_s"], r["mean_gap_pct"], marker="o", label=m)
+        ax.set_xscale("log")
+        ax.set_title(f"{s} (wall-clock study)")
+        ax.set_xlabel("budget per instance (s, one thread)")
+        ax.set_ylabel("mean gap to best known (%)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sets", default="scale-validation", help=f"comma-separated, of {list(SETS)}")
+    a = p.parse_args()
+    names = [s.strip() for s in a.sets.split(",") if s.strip()]
+    unknown = [s for s in names if s not in SETS]
+    if unknown:
+        raise SystemExit(f"--sets: unknown {unknown}; known: {list(SETS)}")
+    rows = pd.concat([run_set(s) for s in names], ignore_index=True)
+    summary = summarize(rows)
+    merged = merge_groups(BENCH / "scale_study.csv", summary, "set", "%.6g")
+    plot(merged, BENCH / "scale_study.png")
+    print(summary.to_string(index=False))
+
+
+if __name__ == "__main__":
+    main()
