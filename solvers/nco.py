@@ -49,21 +49,24 @@ def _loaded(path: str):
     return net, meta.get("domain") or {}
 
 
-def _warnings(instance: Instance, path: str) -> list[str]:
+def _warnings(instance: Instance, path: str, prob) -> list[str]:
     from ckboo.nco.checkpoint import outside
 
     domain = _loaded(path)[1]
     if not domain:
         return [f"checkpoint {Path(path).name} records no training domain: unchecked"]
-    return outside(instance, domain)
+    return outside(instance, domain, prob=prob)
 
 
-def _decode(instance: Instance, path: str, starts: int, deadline: float | None
-            ) -> list[int] | None:
+def _decode(instance: Instance, path: str, starts: int, deadline: float | None):
+    """(the best rollout or None, the instance's matrices): built once per solve, for the
+    decoding and the domain check alike."""
     from ckboo.nco.decode import best_rollout
+    from ckboo.nco.reduced import Problem
 
+    prob = Problem.of(instance)
     with torch_threads(INFERENCE_THREADS):
-        return best_rollout(_loaded(path)[0], instance, starts, deadline)[0]
+        return best_rollout(_loaded(path)[0], instance, starts, deadline, prob)[0], prob
 
 
 @register
@@ -97,7 +100,7 @@ class NcoGreedy(CheckpointSolver):
         t0 = time.perf_counter()
         deadline = stop.start(t0).deadline
         try:
-            seq = _decode(instance, self.checkpoint, self.starts, deadline)
+            seq, prob = _decode(instance, self.checkpoint, self.starts, deadline)
         except DecodeTimeout as exc:
             return decode_timed_out(instance, self.name, t0, seed, exc)
         if seq is None:
@@ -108,7 +111,7 @@ class NcoGreedy(CheckpointSolver):
             extras["rollout_objective"] = evaluate(instance, seq).total
             extras["rollout_sequence"] = " ".join(map(str, seq))
             seq = best_order(instance, seq, deadline, multistart=True)
-        warnings = _warnings(instance, self.checkpoint)
+        warnings = _warnings(instance, self.checkpoint, prob)
         if warnings:
             extras["warnings"] = warnings
         return make_solution(instance, self.name, seq, status="feasible",
@@ -136,7 +139,7 @@ class NcoSearch(CheckpointSolver):
         t0 = time.perf_counter()
         tracker = stop.start(t0)
         try:
-            seq = _decode(instance, self.checkpoint, self.starts, tracker.deadline)
+            seq, prob = _decode(instance, self.checkpoint, self.starts, tracker.deadline)
         except DecodeTimeout as exc:
             return decode_timed_out(instance, self.name, t0, seed, exc)
         if seq is None:
@@ -145,7 +148,7 @@ class NcoSearch(CheckpointSolver):
         rollout_obj = evaluate(instance, seq).total
         seq, stats = polish(instance, seq, tracker, seed=seed)
         extras: dict[str, Any] = {"rollout_objective": rollout_obj, **stats}
-        warnings = _warnings(instance, self.checkpoint)
+        warnings = _warnings(instance, self.checkpoint, prob)
         if warnings:
             extras["warnings"] = warnings
         return make_solution(instance, self.name, seq, status="feasible",

@@ -33,18 +33,20 @@ def load_nco(path: str | Path) -> tuple[NcoPolicy, dict]:  # or an NcoLightPolic
     return net, data.meta
 
 
-def instance_domain_values(inst: Instance) -> dict[str, float]:
-    """The quantities the training domain bounds, for one instance."""
-    g = squash(Problem.of(inst).global_scales)
+def instance_domain_values(inst: Instance, prob: Problem | None = None) -> dict[str, float]:
+    """The quantities the training domain bounds, for one instance (``prob``: its matrices, when
+    the caller has them)."""
+    g = squash((prob or Problem.of(inst)).global_scales)
     n_pairs = (inst.n_nodes - 1) * (inst.n_nodes - 2) / 2
     return {"nodes": inst.n_nodes - 1, "n_beams": inst.n_beams, "spread_K": inst.spread_K,
             "forbidden_share": len(inst.forbidden) / n_pairs if n_pairs else 0.0,
             "dose_scale": float(g[0]), "leg_scale": float(g[1]), "spread_scale": float(g[2])}
 
 
-def outside(inst: Instance, domain: dict[str, list[float]], slack: float = 0.05) -> list[str]:
+def outside(inst: Instance, domain: dict[str, list[float]], slack: float = 0.05,
+            prob: Problem | None = None) -> list[str]:
     """What of ``inst`` lies outside ``domain`` (relative slack on each range)."""
-    vals = instance_domain_values(inst)
+    vals = instance_domain_values(inst, prob)
     out = []
     for k, v in vals.items():
         if k not in domain:

@@ -104,9 +104,10 @@ class _Scorer:
 
 @torch.inference_mode()
 def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
-             deadline: float | None = None) -> list[list[int] | None]:
-    """``starts`` greedy rollouts (the first forced to the k most likely first beams)."""
-    prob = Problem.of(inst)
+             deadline: float | None = None, prob: Problem | None = None) -> list[list[int] | None]:
+    """``starts`` greedy rollouts (the first forced to the k most likely first beams); ``prob``:
+    the instance's matrices when the caller has them already."""
+    prob = prob or Problem.of(inst)
     _check(deadline, "before the first step")
     window = net.cfg.window
     score = _Scorer(net, prob, deadline)
@@ -141,11 +142,12 @@ def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
 
 @torch.inference_mode()
 def backtracking_rollout(net: NcoPolicy | NcoLightPolicy, inst: Instance, max_steps: int,
-                         deadline: float | None = None) -> list[int] | None:
+                         deadline: float | None = None, prob: Problem | None = None
+                         ) -> list[int] | None:
     """The greedy rollout, but at a dead end (no allowed next beam) it goes back to the last
     step that had an untried candidate and takes the network's next choice there; depth first,
     at most ``max_steps`` network steps (a work budget). None: no sequence within it."""
-    prob = Problem.of(inst)
+    prob = prob or Problem.of(inst)
     score = _Scorer(net, prob, deadline)
     red = Reduced(prob)
     stack: list[list[int]] = []  # per depth: the untried candidates, best last
@@ -170,19 +172,20 @@ def backtracking_rollout(net: NcoPolicy | NcoLightPolicy, inst: Instance, max_st
     return list(red.prefix)
 
 
-def best_rollout(net: NcoPolicy, inst: Instance, starts: int = 1, deadline: float | None = None
-                 ) -> tuple[list[int] | None, float]:
+def best_rollout(net: NcoPolicy, inst: Instance, starts: int = 1, deadline: float | None = None,
+                 prob: Problem | None = None) -> tuple[list[int] | None, float]:
     """The best of the rollouts by the shared evaluator, and its objective (inf: none). When
     every rollout ran into a forbidden-edge dead end, the greedy rollout backtracks
     (:func:`backtracking_rollout`, at most 20 N network steps)."""
+    prob = prob or Problem.of(inst)
     best, best_obj = None, math.inf
-    for seq in rollouts(net, inst, starts, deadline):
+    for seq in rollouts(net, inst, starts, deadline, prob):
         if seq is None:
             continue
         obj = evaluate(inst, seq).total
         if obj < best_obj:
             best, best_obj = seq, obj
     if best is None:
-        best = backtracking_rollout(net, inst, 20 * inst.n_beams, deadline)
+        best = backtracking_rollout(net, inst, 20 * inst.n_beams, deadline, prob)
         best_obj = math.inf if best is None else evaluate(inst, best).total
     return best, best_obj
