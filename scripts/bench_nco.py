@@ -19,8 +19,6 @@ Nothing held out is read.
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -32,6 +30,7 @@ from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import load_instance
 from ckboo.core.paths import INSTANCES_DIR
 from ckboo.core.registry import make_solver
+from ckboo.runner.bench import busy_loop
 from ckboo.runner.run import SolverSpec, instance_files, load_all, make_jobs, run_jobs
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -59,19 +58,13 @@ def timings(solvers: dict[str, object], insts: list, repeats: int = 3) -> dict[t
     times: dict[tuple[str, str], list[float]] = {}
     for _ in tqdm(range(repeats), desc="timing blocks"):
         for load in ("idle", "busy"):
-            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load == "busy" else None
-            try:
-                time.sleep(0.5 if hog else 0.0)
+            with busy_loop(load == "busy"):
                 for name, solver in solvers.items():
                     solver.solve(insts[0], seed=0)  # warm-up
                     for inst in insts:
                         t0 = time.perf_counter()
                         solver.solve(inst, seed=0)
                         times.setdefault((name, load), []).append(time.perf_counter() - t0)
-            finally:
-                if hog:
-                    hog.kill()
-                    hog.wait()
     return {k: float(np.median(v)) for k, v in times.items()}
 
 

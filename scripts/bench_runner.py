@@ -30,6 +30,7 @@ from ckboo.core.atomic import write_text_atomic
 from ckboo.core.paths import INSTANCES_DIR
 from ckboo.core.registry import solver_names
 from ckboo.report.tables import table1
+from ckboo.runner.bench import busy_loop
 from ckboo.runner.dask_local import local_dask_cluster
 from ckboo.runner.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 from ckboo.runner.run import SolverSpec, load_all, make_jobs, run
@@ -92,11 +93,8 @@ def main() -> None:
     all_specs = [SolverSpec(n) for n in solver_names()]
     ljobs = make_jobs(few, all_specs, [0])
     idle, ti = timed(ljobs, SerialExecutor())
-    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
+    with busy_loop(settle_s=0.0):
         busy, tb = timed(ljobs, SerialExecutor())
-    finally:
-        hog.kill()
     same = key_table(idle, few).equals(key_table(busy, few))
     note(f"default budgets, {len(ljobs)} jobs ({', '.join(solver_names())}): idle", round(ti, 1), "s")
     note("same jobs with a busy-loop process beside", round(tb, 1), "s")

@@ -44,6 +44,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -172,10 +173,44 @@ def _smooth_field(rng: np.random.Generator, directions: np.ndarray, bumps: int =
     return (f - f.mean()) / sd if sd > 0 else np.zeros_like(f)
 
 
-def _lognormal_doses(rng: np.random.Generator, draw: Draw, directions: np.ndarray
-                     ) -> dict[str, np.ndarray]:
+PoolOf = Callable[[str], np.ndarray]
+
+
+def pool_features(name: str) -> np.ndarray:
+    """The phantom patients' per-beam features of one structure: the pool both dose sources
+    start from."""
+    return default_source().pool[name]
+
+
+class DrawLike(Protocol):
+    """What the shared builders read of a draw (:class:`Draw` and the nco family's alike)."""
+
+    n_beams: int
+    oars: tuple[str, ...]
+    oar_weights: tuple[float, ...]
+    dose_scale: float
+    log_sigma: float
+    oar_correlation: float
+    smoothness: float
+    spread_K: float
+    return_home: bool
+
+
+def cap_node_directions(rng: np.random.Generator, m: int, min_elevation_deg: float, lattice: bool
+                        ) -> np.ndarray:
+    """``m`` unit directions on the cap above ``min_elevation_deg``: a Fibonacci lattice at a
+    random phase, or uniform on the cap's area."""
+    if lattice:
+        return cap_directions(m, min_elevation_deg, phase=rng.uniform(0, 2 * np.pi))
+    z = rng.uniform(np.sin(np.radians(min_elevation_deg)), 1.0, m)
+    phi = rng.uniform(0.0, 2 * np.pi, m)
+    r = np.sqrt(1.0 - z**2)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def lognormal_doses(rng: np.random.Generator, draw: DrawLike, directions: np.ndarray,
+                    pool: PoolOf = pool_features) -> dict[str, np.ndarray]:
     """Per-OAR log-doses = pool log-mean + sigma x (shared + own part, each iid + smooth)."""
-    pool = default_source().pool
     n = directions.shape[0]
 
     def unit_noise() -> np.ndarray:
@@ -184,45 +219,36 @@ def _lognormal_doses(rng: np.random.Generator, draw: Draw, directions: np.ndarra
 
     shared = unit_noise()
     rho = draw.oar_correlation
-    out = {TARGET: np.exp(np.log(np.median(pool[TARGET])) + 0.1 * unit_noise())}
+    out = {TARGET: np.exp(np.log(np.median(pool(TARGET))) + 0.1 * unit_noise())}
     for o in draw.oars:
         z = np.sqrt(rho) * shared + np.sqrt(1 - rho) * unit_noise()
-        out[o] = np.exp(np.mean(np.log(np.maximum(pool[o], 1e-6))) + draw.log_sigma * z)
+        out[o] = np.exp(np.mean(np.log(np.maximum(pool(o), 1e-6))) + draw.log_sigma * z)
     return out
 
 
-def _patient_doses(rng: np.random.Generator, draw: Draw, n: int) -> dict[str, np.ndarray]:
+def patient_doses(rng: np.random.Generator, draw: DrawLike, n: int, pool: PoolOf = pool_features
+                  ) -> dict[str, np.ndarray]:
     """The paper's: each node gets a random phantom beam's features, then the augmentation."""
-    pool = default_source().pool
-    idx = rng.integers(0, pool[TARGET].size, n)
-    return {k: augment(rng, pool[k][idx], CV2) for k in (TARGET, *draw.oars)}
+    idx = rng.integers(0, pool(TARGET).size, n)
+    return {k: augment(rng, pool(k)[idx], CV2) for k in (TARGET, *draw.oars)}
 
 
-def build_instance(seed: int, draw: Draw, name: str, family: str = "custom") -> Instance:
-    """The instance of ``draw`` with randomness from ``seed`` (node 0 is home)."""
-    rng = np.random.default_rng([int(seed), 1])
-    m = draw.n_beam_nodes
-    if draw.lattice:
-        dirs = cap_directions(m, draw.min_elevation_deg, phase=rng.uniform(0, 2 * np.pi))
-    else:
-        zmin = np.sin(np.radians(draw.min_elevation_deg))
-        z = rng.uniform(zmin, 1.0, m)
-        phi = rng.uniform(0.0, 2 * np.pi, m)
-        r = np.sqrt(1.0 - z**2)
-        dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-    iso = np.asarray(draw.isocenter_mm, dtype=float)
-    home = iso + draw.home_radius_mm * np.asarray(HOME_DIRECTIONS[draw.home])
-    coords = np.vstack([home, iso + SAD_MM * dirs])
-    dose = (_patient_doses(rng, draw, m) if draw.source == "patients"
-            else _lognormal_doses(rng, draw, dirs))
-    for o in draw.oars:
-        dose[o] = dose[o] * draw.dose_scale
-    dose = {k: np.concatenate([[float(np.median(v))], v]) for k, v in dose.items()}  # home: unused
-    forbidden: list[list[int]] = []
-    if draw.forbidden_fraction > 0:
-        iu = np.triu_indices(m, k=1)
-        pick = rng.random(iu[0].size) < draw.forbidden_fraction
-        forbidden = [[int(a) + 1, int(b) + 1] for a, b in zip(iu[0][pick], iu[1][pick], strict=True)]
+def random_forbidden(rng: np.random.Generator, m: int, fraction: float) -> list[list[int]]:
+    """A uniform share of the beam-beam edges (nodes 1..m), each pair once."""
+    if fraction <= 0:
+        return []
+    iu = np.triu_indices(m, k=1)
+    pick = rng.random(iu[0].size) < fraction
+    return [[int(a) + 1, int(b) + 1] for a, b in zip(iu[0][pick], iu[1][pick], strict=True)]
+
+
+def instance_from_parts(seed: int, draw: DrawLike, name: str, family: str, iso: np.ndarray,
+                        coords: np.ndarray, dose: dict[str, np.ndarray], forbidden: list[list[int]]
+                        ) -> Instance:
+    """The validated instance of a draw's drawn parts: OAR doses scaled, home (node 0) given the
+    median dose (unused), the draw recorded under ``generator``."""
+    dose = {k: v * draw.dose_scale if k in draw.oars else v for k, v in dose.items()}
+    dose = {k: np.concatenate([[float(np.median(v))], v]) for k, v in dose.items()}
     structures = {TARGET: {"role": "target", "weight": 1.0}}
     structures.update({o: {"role": "oar", "weight": w} for o, w in zip(draw.oars, draw.oar_weights,
                                                                           strict=True)})
@@ -236,6 +262,20 @@ def build_instance(seed: int, draw: Draw, name: str, family: str = "custom") -> 
     if forbidden:
         data["forbidden"] = forbidden
     return Instance.from_dict(data, source=name)
+
+
+def build_instance(seed: int, draw: Draw, name: str, family: str = "custom") -> Instance:
+    """The instance of ``draw`` with randomness from ``seed`` (node 0 is home)."""
+    rng = np.random.default_rng([int(seed), 1])
+    m = draw.n_beam_nodes
+    dirs = cap_node_directions(rng, m, draw.min_elevation_deg, draw.lattice)
+    iso = np.asarray(draw.isocenter_mm, dtype=float)
+    home = iso + draw.home_radius_mm * np.asarray(HOME_DIRECTIONS[draw.home])
+    coords = np.vstack([home, iso + SAD_MM * dirs])
+    dose = (patient_doses(rng, draw, m) if draw.source == "patients"
+            else lognormal_doses(rng, draw, dirs))
+    forbidden = random_forbidden(rng, m, draw.forbidden_fraction)
+    return instance_from_parts(seed, draw, name, family, iso, coords, dose, forbidden)
 
 
 def _jsonable(d: dict) -> dict:

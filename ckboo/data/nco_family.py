@@ -43,17 +43,23 @@ one by one).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from ckboo.core.instance import FORMAT, Instance, save_instance
+from ckboo.core.instance import Instance, save_instance
 from ckboo.core.paths import INSTANCES_DIR
-from ckboo.data.family import HOME_DIRECTIONS, _jsonable, _smooth_field
-from ckboo.data.generator import CV2, OARS, SAD_MM, TARGET, augment, default_source
-from ckboo.planning.nodes import cap_directions
+from ckboo.data.family import (
+    HOME_DIRECTIONS,
+    cap_node_directions,
+    instance_from_parts,
+    lognormal_doses,
+    patient_doses,
+    random_forbidden,
+)
+from ckboo.data.generator import OARS, SAD_MM, TARGET, default_source
 
 NCO_OARS = (*OARS, "Chest Wall")
 POOL_ALIAS = {"Chest Wall": "Ribs"}  # an OAR the phantoms do not contour: features from this one
@@ -174,12 +180,7 @@ def _directions(rng: np.random.Generator, d: NcoDraw) -> np.ndarray:
             out.append(np.stack([np.cos(e) * np.cos(phi), np.cos(e) * np.sin(phi),
                                  np.full(c, np.sin(e))], axis=1))
         return np.vstack(out)
-    if d.lattice:
-        return cap_directions(m, d.min_elevation_deg, phase=rng.uniform(0, 2 * np.pi))
-    z = rng.uniform(np.sin(np.radians(d.min_elevation_deg)), 1.0, m)
-    phi = rng.uniform(0.0, 2 * np.pi, m)
-    r = np.sqrt(1.0 - z**2)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return cap_node_directions(rng, m, d.min_elevation_deg, d.lattice)
 
 
 def _pool(name: str) -> np.ndarray:
@@ -200,19 +201,8 @@ def _doses(rng: np.random.Generator, d: NcoDraw, dirs: np.ndarray) -> dict[str, 
             out[o] = np.where(inside, high, 0.02 * np.median(_pool(o)) * rng.uniform(0.5, 1.5, n))
         return out
     if d.source == "patients":
-        idx = rng.integers(0, _pool(TARGET).size, n)
-        return {k: augment(rng, _pool(k)[idx], CV2) for k in (TARGET, *d.oars)}
-
-    def unit_noise() -> np.ndarray:
-        return (np.sqrt(1 - d.smoothness) * rng.normal(size=n)
-                + np.sqrt(d.smoothness) * _smooth_field(rng, dirs))
-
-    shared = unit_noise()
-    out = {TARGET: np.exp(np.log(np.median(_pool(TARGET))) + 0.1 * unit_noise())}
-    for o in d.oars:
-        z = np.sqrt(d.oar_correlation) * shared + np.sqrt(1 - d.oar_correlation) * unit_noise()
-        out[o] = np.exp(np.mean(np.log(np.maximum(_pool(o), 1e-6))) + d.log_sigma * z)
-    return out
+        return patient_doses(rng, d, n, pool=_pool)
+    return lognormal_doses(rng, d, dirs, pool=_pool)
 
 
 def _segment_near(coords: np.ndarray, center: np.ndarray, radius: float) -> list[list[int]]:
@@ -234,29 +224,10 @@ def build_nco_instance(seed: int, d: NcoDraw, name: str, family: str) -> Instanc
     home = iso + d.home_radius_mm * np.asarray(HOME_DIRECTIONS[d.home])
     coords = np.vstack([home, iso + SAD_MM * dirs])
     dose = _doses(rng, d, dirs)
-    for o in d.oars:
-        dose[o] = dose[o] * d.dose_scale
-    dose = {k: np.concatenate([[float(np.median(v))], v]) for k, v in dose.items()}  # home: unused
-    m = d.n_beam_nodes
-    forbidden: list[list[int]] = []
-    if d.forbidden_fraction > 0:
-        iu = np.triu_indices(m, k=1)
-        pick = rng.random(iu[0].size) < d.forbidden_fraction
-        forbidden = [[int(a) + 1, int(b) + 1] for a, b in zip(iu[0][pick], iu[1][pick], strict=True)]
+    forbidden = random_forbidden(rng, d.n_beam_nodes, d.forbidden_fraction)
     if d.no_crossing_mm > 0:
         forbidden = _segment_near(coords, iso, d.no_crossing_mm)
-    structures = {TARGET: {"role": "target", "weight": 1.0}}
-    structures.update({o: {"role": "oar", "weight": w} for o, w in zip(d.oars, d.oar_weights, strict=True)})
-    data = {
-        "format": FORMAT, "name": name, "n_beams": d.n_beams, "home": 0,
-        "isocenter_mm": iso.tolist(), "coords_mm": coords.tolist(), "structures": structures,
-        "dose": {k: v.tolist() for k, v in dose.items()}, "spread_K": d.spread_K,
-        "return_home": d.return_home,
-        "generator": {"family": family, "seed": int(seed), "draw": _jsonable(asdict(d))},
-    }
-    if forbidden:
-        data["forbidden"] = forbidden
-    return Instance.from_dict(data, source=name)
+    return instance_from_parts(seed, d, name, family, iso, coords, dose, forbidden)
 
 
 def nco_family_instance(seed: int, family: NcoFamily = NCO_FAMILY, name: str | None = None

@@ -80,6 +80,13 @@ class Reduced:
     def beams_left(self) -> int:
         return self.p.inst.n_beams - len(self.prefix)
 
+    def copy(self) -> Reduced:
+        """A snapshot that a later :meth:`add` of either leaves alone (the problem is shared)."""
+        out = Reduced.__new__(Reduced)
+        out.p, out.current, out.prefix = self.p, self.current, list(self.prefix)
+        out.remaining, out.spread_to_prefix = self.remaining.copy(), self.spread_to_prefix.copy()
+        return out
+
     def add(self, v: int) -> None:
         if not self.remaining[v]:
             raise ValueError(f"node {v} is home or already in the prefix")

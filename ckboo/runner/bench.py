@@ -11,6 +11,11 @@ holds timings).
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +30,22 @@ def fresh_process_executor(workers: int = 1, threads: int | None = 1,
     """Each job in a process of its own: its time starts cold and its peak memory is its own."""
     return ProcessExecutor(workers, threads=threads, safety_cap_s=safety_cap_s,
                            fresh_process_per_job=True)
+
+
+@contextmanager
+def busy_loop(active: bool = True, settle_s: float = 0.5) -> Iterator[None]:
+    """The loaded machine of a timing study: one busy-loop process beside the block, given
+    ``settle_s`` to be scheduled before the block starts, killed (and reaped) after it even when
+    the block raises. ``active=False`` is the idle block, so a loop over loads stays one loop."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if active else None
+    try:
+        if hog is not None:
+            time.sleep(settle_s)
+        yield
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()
 
 
 def merge_groups(path: Path, new: pd.DataFrame, key: str, float_format: str,

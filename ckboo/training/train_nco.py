@@ -25,6 +25,7 @@ import argparse
 import csv
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -91,42 +92,42 @@ class Args:
 
 
 # ----- examples ----------------------------------------------------------------------------------
-def examples_of(inst: Instance, sequence: tuple[int, ...], window: int
-                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
-    """Every suffix of ``sequence`` (and of its reverse on a closed path) as (tokens, glob,
-    pairs, legal, target token index)."""
-    prob = Problem.of(inst)
-    out = []
-    orders = [list(sequence)] + ([list(sequence)[::-1]] if inst.return_home else [])
+def expert_steps(prob: Problem, sequence: tuple[int, ...], window: int
+                 ) -> Iterator[tuple[Reduced, np.ndarray, np.ndarray, int]]:
+    """The expert's walk: for every suffix of ``sequence`` (and of its reverse on a closed path,
+    the same tour read backwards) the reduced instance before its first beam, the candidate
+    window, which candidates are legal, and the index of the expert's beam among them. The
+    reduced instance is extended after the consumer has read it."""
+    orders = [list(sequence)] + ([list(sequence)[::-1]] if prob.inst.return_home else [])
     for seq in orders:
         red = Reduced(prob)
         for nxt in seq:
             cand = red.window(window, must=nxt)
-            ok = legal(red, cand)
-            tok, g, pairs = step_tokens(red, cand)
-            out.append((tok, g, pairs, ok, 2 + int(np.flatnonzero(cand == nxt)[0])))
+            yield red, cand, legal(red, cand), int(np.flatnonzero(cand == nxt)[0])
             red.add(nxt)
+
+
+def examples_of(inst: Instance, sequence: tuple[int, ...], window: int
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]]:
+    """The heavy decoder's examples: (tokens, glob, pairs, legal, target token index) per step
+    of :func:`expert_steps` (tokens 0 and 1 are the current node and the global token)."""
+    out = []
+    for red, cand, ok, target in expert_steps(Problem.of(inst), sequence, window):
+        tok, g, pairs = step_tokens(red, cand)
+        out.append((tok, g, pairs, ok, 2 + target))
     return out
 
 
 def light_examples_of(inst: Instance, sequence: tuple[int, ...], window: int) -> tuple:
-    """The light decoder's data of one instance: its static inputs once, and every suffix's step
-    (as :func:`examples_of`) as candidate ids and step features."""
+    """The light decoder's data of one instance: its static inputs once, and every step of
+    :func:`expert_steps` as candidate ids and step features."""
     prob = Problem.of(inst)
     static = tuple(torch.from_numpy(x) for x in static_tokens(prob))
     reds, steps, targets = [], [], []
-    orders = [list(sequence)] + ([list(sequence)[::-1]] if inst.return_home else [])
-    for seq in orders:
-        red = Reduced(prob)
-        for nxt in seq:
-            cand = red.window(window, must=nxt)
-            snap = Reduced.__new__(Reduced)
-            snap.__dict__ = {**red.__dict__, "remaining": red.remaining.copy(),
-                             "spread_to_prefix": red.spread_to_prefix.copy(), "prefix": list(red.prefix)}
-            reds.append(snap)
-            steps.append((cand, legal(red, cand)))
-            targets.append(int(np.flatnonzero(cand == nxt)[0]))
-            red.add(nxt)
+    for red, cand, ok, target in expert_steps(prob, sequence, window):
+        reds.append(red.copy())
+        steps.append((cand, ok))
+        targets.append(target)
     cur, cand, pad, feats, glob = light_inputs(reds, steps)
     ok = torch.zeros(pad.shape, dtype=torch.bool)
     for b, (_, legal_b) in enumerate(steps):

@@ -1,9 +1,17 @@
 import math
+import os
+import time
 
 import pandas as pd
 import pytest
 
-from ckboo.runner.bench import chosen_groups, median_time_by_size, merge_groups, time_exponent
+from ckboo.runner.bench import (
+    busy_loop,
+    chosen_groups,
+    median_time_by_size,
+    merge_groups,
+    time_exponent,
+)
 
 
 def test_merge_replaces_the_rerun_groups_and_keeps_the_others(tmp_path):
@@ -64,3 +72,20 @@ def test_time_exponent_leaves_out_the_sizes_answered_without_a_model():
     # without the column every size counts
     assert time_exponent(rows.drop(columns="stopped_by")) < 0
     assert math.isnan(time_exponent(rows[rows["n_nodes"] >= 400]))
+
+
+def _cpu_seconds_of_children() -> float:
+    t = os.times()
+    return t.children_user + t.children_system
+
+
+def test_the_busy_loop_runs_during_the_block_and_is_reaped_after_it_even_on_error():
+    before = _cpu_seconds_of_children()
+    with pytest.raises(RuntimeError), busy_loop(settle_s=0.0):
+        time.sleep(0.6)
+        raise RuntimeError("the block fails")
+    burnt = _cpu_seconds_of_children() - before  # counted only once the child is reaped
+    assert burnt > 0.05
+    with busy_loop(active=False):
+        pass
+    assert _cpu_seconds_of_children() - before == pytest.approx(burnt)
