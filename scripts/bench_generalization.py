@@ -4,7 +4,10 @@
         [--parts families,ksweep,budget,kicks,augment,threads]
 
 ``families``: every method at its default work budget on each held-out family of
-``instances/generalization/`` (50 instances each), on validation, test and each patient; per set
+``instances/generalization/`` (50 instances each, 20 in M-2000), on validation, test and each
+patient; ``nco`` at its default decoding and ``nco (greedy)``, its own rollout alone. The
+``nco_range`` column says whether a set is inside nco's training family (in-range) or one of the
+sets it never saw the like of (held-out: its six families, heavy-tails and foreign-planner); per set
 the mean objective, the mean gap to the best known, the share of instances where the method beats
 the heuristic and how many rows carry a training-domain warning. Best known per instance = the
 best of the folder's ``best_known.csv`` (``scripts/best_known.py``: ILS with stall 1,000, plus
@@ -49,8 +52,6 @@ needs, without hours of unchanged sets.
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -71,15 +72,26 @@ from ckboo.data.fingerprint import (
     relative,
     table1_best_known,
 )
+from ckboo.data.nco_family import NCO_HELD_OUT_FAMILIES
 from ckboo.report.figures import method_color, plt, save_figure
-from ckboo.runner.bench import chosen_groups, merge_groups
+from ckboo.runner.bench import busy_loop, chosen_groups, merge_groups
 from ckboo.runner.run import LoadedInstance, SolverSpec, load_all, make_jobs, run_jobs
 from solvers.dqn import DEFAULT_CHECKPOINT, INFERENCE_THREADS, DqnGreedy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
 RESULTS_DIR = REPO_ROOT / "results"
 
-METHODS = ("dqn", "dqn-search", "heuristic", "heuristic-ls", "ils", "random")
+# nco's own greedy rollout (one start, no reorder) is a row of its own: its default decoding
+# (two starts and the reorder) is the ``nco`` row
+NCO_GREEDY = "nco (greedy)"
+METHODS = ("dqn", "dqn-search", "nco", NCO_GREEDY, "nco-search", "heuristic", "heuristic-ls", "ils",
+           "random")
+# The sets outside nco's training family (ckboo.data.nco_family): its six held-out families, and
+# two of dqn's that lie outside it in one parameter, heavy-tails (log-dose sigma 2.0) and
+# foreign-planner (1.3; the family's is 0.2-1.2). Every other set is inside its ranges: the
+# patients are in its dose pool, and dqn's M-300, N-40, K-0.05, forbidden-40 and dose-x30
+# became in-range when the family grew to cover what the suite supports.
+NCO_HELD_OUT_SETS = frozenset(NCO_HELD_OUT_FAMILIES) | {"heavy-tails", "foreign-planner"}
 # the plain rollout of the same dqn rows (the paper's decoding), read from their extras: no
 # extra solving, so the table shows the shipped decoding and the paper's side by side
 ROLLOUT = "dqn (rollout)"
@@ -111,8 +123,20 @@ def best_known_file(files: list[Path]) -> dict[str, float]:
 
 
 def specs(ckpt: str, stop: Stop | None = None, methods=METHODS) -> list[SolverSpec]:
-    return [SolverSpec(m, params={"checkpoint": ckpt} if m.startswith("dqn") else {},
-                       stops=(stop,) if stop else ()) for m in methods]
+    """``ckpt`` is dqn's checkpoint (None: the shipped one); nco runs its shipped checkpoint."""
+    stops = (stop,) if stop else ()
+    out = []
+    for m in methods:
+        if m == NCO_GREEDY:
+            out.append(SolverSpec("nco", {"starts": 1, "reorder": False}, stops, label=NCO_GREEDY))
+        else:
+            out.append(SolverSpec(m, {"checkpoint": ckpt} if m.startswith("dqn") else {}, stops))
+    return out
+
+
+def nco_range(name: str) -> str:
+    """Whether a set lies inside nco's training family ("in-range") or not ("held-out")."""
+    return "held-out" if name in NCO_HELD_OUT_SETS else "in-range"
 
 
 def solve(items: list[LoadedInstance], sp: list[SolverSpec], workers: int, desc: str,
@@ -162,7 +186,8 @@ def families_part(ckpt: str, workers: int, methods=METHODS, only: list[str] | No
         for m in table_methods(df):
             part = df[df["method"] == m].set_index("instance")
             gap = part["objective"] / ref[part.index] - 1.0
-            out.append({"set": name, "method": m, "n_instances": len(part),
+            out.append({"set": name, "nco_range": nco_range(name), "method": m,
+                        "n_instances": len(part),
                         "mean_objective": part["objective"].mean(), "mean_gap": gap.mean(),
                         "max_gap": gap.max(),
                         "beats_heuristic": float((part["objective"] < heur[part.index] - 1e-9).mean()),
@@ -391,19 +416,13 @@ def threads_part(ckpt: str, repeats: int = THREAD_REPEATS) -> pd.DataFrame:
     steal: dict[tuple, list[int]] = {}
     for _ in tqdm(range(repeats), desc="thread blocks"):
         for load in loads:
-            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load != "idle" else None
-            try:
-                time.sleep(0.5 if hog else 0.0)
+            with busy_loop(load != "idle"):
                 for what, fn, threads in configs:
                     ts, st = block(fn, threads)
                     times.setdefault((load, what, threads), []).append(ts)
                     if st is not None:
                         acc = steal.setdefault((load, what, threads), [0, 0])
                         acc[0], acc[1] = acc[0] + st[0], acc[1] + st[1]
-            finally:
-                if hog:
-                    hog.kill()
-                    hog.wait()
     rows = []
     for (load, what, threads), blocks in times.items():
         flat = np.concatenate(blocks)

@@ -349,11 +349,14 @@ def generalization_md(path: Path, df: pd.DataFrame | None = None) -> list[str]:
     g = pd.read_csv(path)
     stale = stale_sets(g, df)
     methods = list(dict.fromkeys(g["method"]))
-    header = ["Set", "n"] + [f"{m}" for m in methods]
+    ranged = "nco_range" in g.columns and g["nco_range"].notna().all()
+    header = ["Set", "n"] + (["for nco"] if ranged else []) + [f"{m}" for m in methods]
     rows = []
     for name, part in g.groupby("set", sort=False):
         cells = {r.method: f"{r.mean_objective:.3f} ({100 * r.mean_gap:+.1f} %)" for r in part.itertuples()}
-        rows.append([str(name), str(int(part["n_instances"].iloc[0]))] + [cells.get(m, "–") for m in methods])
+        rows.append([str(name), str(int(part["n_instances"].iloc[0]))]
+                    + ([str(part["nco_range"].iloc[0])] if ranged else [])
+                    + [cells.get(m, "–") for m in methods])
     warn = ([f"**Stale rows: {', '.join(stale)}.** They were computed on other versions of those "
              "instance files than the ones in `instances/` now (the files' fingerprint, or the "
              "patients' objectives in Table 1, differ). Rerun "

@@ -148,6 +148,14 @@ def test_report_lists_solver_warnings_and_the_generalization_table(tmp_path):
     assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
     t1["objective"] = 11.5
     assert not any("Stale" in line for line in report.generalization_md(csv, t1))
+    # the table says which sets nco's training family covers
+    pd.DataFrame([{**row, "nco_range": "in-range"},
+                  {**row, "set": "M-2000", "nco_range": "held-out", "mean_objective": 30.0}]
+                 ).to_csv(csv, index=False)
+    md = report.generalization_md(csv, t1)
+    assert "| Set | n | for nco | ils |" in md
+    assert "| patient1 | 1 | in-range | 11.500 (+0.0 %) |" in md
+    assert "| M-2000 | 1 | held-out | 30.000 (+0.0 %) |" in md
     # and so is one whose files changed since (another fingerprint recorded)
     pd.DataFrame([{**row, "instances_sha256": "0" * 64}]).to_csv(csv, index=False)
     assert any("Stale rows: patient1" in line for line in report.generalization_md(csv, t1))
