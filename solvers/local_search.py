@@ -32,7 +32,11 @@ EPS = 1e-12
 class TourState:
     """A current sequence with its objective maintained incrementally under the moves."""
 
-    def __init__(self, instance: Instance, sequence: Sequence[int]):
+    def __init__(self, instance: Instance, sequence: Sequence[int],
+                 candidates: np.ndarray | None = None):
+        """``candidates``: a boolean mask over the nodes; the exchange then brings in only
+        unselected nodes of the mask (a candidate list, as LKH's: the O(N M) exchange scan
+        shrinks to O(N C)). Kicks still draw from every unselected node."""
         inst = instance
         n = inst.n_nodes
         self.inst = inst
@@ -45,6 +49,9 @@ class TourState:
         self.f = inst.beam_score
         self.S = inst.spread
         self.beams = inst.beam_nodes
+        self.candidates = None if candidates is None else np.asarray(candidates, dtype=bool)
+        if self.candidates is not None and self.candidates.shape != (n,):
+            raise ValueError(f"candidates: a mask of {n} nodes, got shape {self.candidates.shape}")
         self.set_sequence(sequence)
 
     # ----- state --------------------------------------------------------------------------
@@ -85,6 +92,8 @@ class TourState:
         base = D[ea, eb]
         best = (0.0, ("none",))
         X = self.unselected()
+        if self.candidates is not None:
+            X = X[self.candidates[X]]
         p_idx = np.arange(1, N + 1)
         if X.size:
             ins = D[np.ix_(X, ea)] + D[np.ix_(X, eb)] - base  # M x (N+1)
@@ -345,11 +354,12 @@ def _order_starts(st: TourState, beams: list[int]) -> list[list[int]]:
 
 
 def polish(instance: Instance, sequence: Sequence[int], tracker: Tracker, *, seed: int = 0,
-           kicks: bool = True) -> tuple[list[int], dict]:
+           kicks: bool = True, candidates: np.ndarray | None = None) -> tuple[list[int], dict]:
     """Local search (and, with ``kicks``, iterated local search) from ``sequence`` until
-    ``tracker``'s stop says so: each kick is one iteration."""
+    ``tracker``'s stop says so: each kick is one iteration. ``candidates``: the exchange's
+    candidate list (:class:`TourState`)."""
     rng = np.random.default_rng(seed)
-    st = TourState(instance, sequence)
+    st = TourState(instance, sequence, candidates)
     start_cost = st.cost
     st.descend(tracker.deadline)
     best_seq, best_cost = list(st.seq), st.cost

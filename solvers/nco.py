@@ -17,6 +17,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
 from ckboo.core.registry import SolverParameterError, checked_int, register
@@ -58,15 +60,27 @@ def _warnings(instance: Instance, path: str, prob) -> list[str]:
     return outside(instance, domain, prob=prob)
 
 
-def _decode(instance: Instance, path: str, starts: int, deadline: float | None):
+def _decode(instance: Instance, path: str, starts: int, deadline: float | None,
+            heat: np.ndarray | None = None):
     """(the best rollout or None, the instance's matrices): built once per solve, for the
-    decoding and the domain check alike."""
+    decoding and the domain check alike. ``heat``: as :func:`ckboo.nco.decode.rollouts`."""
     from ckboo.nco.decode import best_rollout
     from ckboo.nco.reduced import Problem
 
     prob = Problem.of(instance)
     with torch_threads(INFERENCE_THREADS):
-        return best_rollout(_loaded(path)[0], instance, starts, deadline, prob)[0], prob
+        return best_rollout(_loaded(path)[0], instance, starts, deadline, prob, heat)[0], prob
+
+
+def candidate_list(instance: Instance, heat: np.ndarray, size: int, sequence: list[int]) -> np.ndarray:
+    """The search's candidate list: the ``size`` beam nodes the policy rated most likely in any
+    step of its rollout (ties by node number), and the rollout's own beams."""
+    beams = instance.beam_nodes
+    order = beams[np.lexsort((beams, -heat[beams]))]
+    mask = np.zeros(instance.n_nodes, dtype=bool)
+    mask[order[:size]] = True
+    mask[sequence] = True
+    return mask
 
 
 @register
@@ -121,16 +135,21 @@ class NcoGreedy(CheckpointSolver):
 @register
 class NcoSearch(CheckpointSolver):
     """The greedy rollout, then the ILS polish until the stop says so (default: 100 kicks without
-    improvement or 2,000 in all, heuristic-ls's). A wall limit counts the rollout."""
+    improvement or 2,000 in all, heuristic-ls's). A wall limit counts the rollout.
+    ``candidates = C > 0``: the polish's exchange brings in only the C nodes the policy rated
+    most likely in its rollout (:func:`candidate_list`, NeuroLKH's idea for LKH's candidate
+    sets); 0, the default, scans every unselected node."""
 
     name = "nco-search"
     role = "learned"
     color = "tab:purple"
     default_stop = SEARCH_STOP
 
-    def __init__(self, checkpoint: str | Path | None = None, starts: int = 1) -> None:
+    def __init__(self, checkpoint: str | Path | None = None, starts: int = 1, candidates: int = 0
+                 ) -> None:
         self.checkpoint = _path(checkpoint)
         self.starts = checked_int(self.name, "starts", starts, 1, 256)
+        self.candidates = checked_int(self.name, "candidates", candidates, 0, 1_000_000)
         _loaded(self.checkpoint)
 
     def solve(self, instance: Instance, stop: Stop = SEARCH_STOP, seed: int = 0) -> Solution:
@@ -138,15 +157,17 @@ class NcoSearch(CheckpointSolver):
 
         t0 = time.perf_counter()
         tracker = stop.start(t0)
+        heat = np.zeros(instance.n_nodes) if self.candidates else None
         try:
-            seq, prob = _decode(instance, self.checkpoint, self.starts, tracker.deadline)
+            seq, prob = _decode(instance, self.checkpoint, self.starts, tracker.deadline, heat)
         except DecodeTimeout as exc:
             return decode_timed_out(instance, self.name, t0, seed, exc)
         if seq is None:
             return dead_end(instance, self.name, t0, seed,
                             "every rollout ran into a forbidden-edge dead end")
         rollout_obj = evaluate(instance, seq).total
-        seq, stats = polish(instance, seq, tracker, seed=seed)
+        cands = None if heat is None else candidate_list(instance, heat, self.candidates, seq)
+        seq, stats = polish(instance, seq, tracker, seed=seed, candidates=cands)
         extras: dict[str, Any] = {"rollout_objective": rollout_obj, **stats}
         warnings = _warnings(instance, self.checkpoint, prob)
         if warnings:

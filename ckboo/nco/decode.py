@@ -104,9 +104,12 @@ class _Scorer:
 
 @torch.inference_mode()
 def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
-             deadline: float | None = None, prob: Problem | None = None) -> list[list[int] | None]:
+             deadline: float | None = None, prob: Problem | None = None,
+             heat: np.ndarray | None = None) -> list[list[int] | None]:
     """``starts`` greedy rollouts (the first forced to the k most likely first beams); ``prob``:
-    the instance's matrices when the caller has them already."""
+    the instance's matrices when the caller has them already. ``heat`` (one entry per node), if
+    given, is raised to each node's highest probability under the policy in any step: how
+    likely the network thought a beam, the learned candidate list of a search."""
     prob = prob or Problem.of(inst)
     _check(deadline, "before the first step")
     window = net.cfg.window
@@ -116,6 +119,9 @@ def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
     reds: list[Reduced | None] = []
     if starts > 1:
         logits = np.where(ok, score([first], [(cand, ok)])[0, :cand.size], -np.inf)
+        if heat is not None and np.isfinite(logits).any():
+            e = np.exp(logits - logits.max())
+            np.maximum.at(heat, cand, e / e.sum())
         order = [int(i) for i in np.argsort(-logits, kind="stable") if np.isfinite(logits[i])]
         for i in order[:starts]:
             r = Reduced(prob)
@@ -136,6 +142,9 @@ def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
             if not np.isfinite(row).any():
                 reds[reds.index(r)] = None
                 continue
+            if heat is not None:
+                e = np.exp(row - row.max())
+                np.maximum.at(heat, c, e / e.sum())
             r.add(int(c[int(np.argmax(row))]))
     return [None if r is None else list(r.prefix) for r in reds]
 
@@ -173,13 +182,14 @@ def backtracking_rollout(net: NcoPolicy | NcoLightPolicy, inst: Instance, max_st
 
 
 def best_rollout(net: NcoPolicy, inst: Instance, starts: int = 1, deadline: float | None = None,
-                 prob: Problem | None = None) -> tuple[list[int] | None, float]:
+                 prob: Problem | None = None, heat: np.ndarray | None = None
+                 ) -> tuple[list[int] | None, float]:
     """The best of the rollouts by the shared evaluator, and its objective (inf: none). When
     every rollout ran into a forbidden-edge dead end, the greedy rollout backtracks
     (:func:`backtracking_rollout`, at most 20 N network steps)."""
     prob = prob or Problem.of(inst)
     best, best_obj = None, math.inf
-    for seq in rollouts(net, inst, starts, deadline, prob):
+    for seq in rollouts(net, inst, starts, deadline, prob, heat):
         if seq is None:
             continue
         obj = evaluate(inst, seq).total

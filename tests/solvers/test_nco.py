@@ -3,6 +3,7 @@ than its start, wall limits honored, the out-of-domain warning where it belongs.
 
 import time
 
+import numpy as np
 import pytest
 
 import solvers  # noqa: F401
@@ -16,6 +17,7 @@ from ckboo.data.nco_family import NCO_FAMILY, nco_family_instance, nco_held_out_
 from ckboo.nco.checkpoint import save_nco
 from ckboo.nco.model import NcoConfig, make_policy
 from ckboo.training.train_nco import training_domain
+from solvers.local_search import TourState
 
 
 @pytest.fixture(scope="module", params=["heavy", "light"])
@@ -116,3 +118,26 @@ def test_dead_ends_backtrack_in_the_networks_order(decoder):
         if back is not None:
             assert evaluate(inst, back).feasible
     assert stranded >= 1 and rescued >= 1
+
+
+def test_the_learned_candidate_list_bounds_what_the_exchange_brings_in(ckpt):
+    from ckboo.nco.checkpoint import load_nco
+    from ckboo.nco.decode import best_rollout
+    from solvers.nco import candidate_list
+
+    inst = random_instance(7, GeneratorConfig(n_beam_nodes=120, n_beams=20))
+    heat = np.zeros(inst.n_nodes)
+    seq, _ = best_rollout(load_nco(ckpt)[0], inst, heat=heat)
+    assert heat[seq].min() > 0 and heat.max() <= 1.0 + 1e-12 and heat[inst.home] == 0
+    mask = candidate_list(inst, heat, 10, seq)
+    assert mask[seq].all() and mask.sum() <= 10 + len(seq) and not mask[inst.home]
+    # the descent alone (no kicks: they draw from every node) stays inside the list
+    st = TourState(inst, seq, mask)
+    st.descend()
+    assert set(st.seq) <= set(np.flatnonzero(mask).tolist())
+    assert st.cost == pytest.approx(evaluate(inst, st.seq).total)
+    s = make_solver("nco-search", checkpoint=ckpt, candidates=10).solve(inst, seed=0)
+    assert s.breakdown == evaluate(inst, s.sequence)
+    assert s.objective <= s.extras["rollout_objective"] + 1e-12
+    with pytest.raises(ValueError, match="candidates"):
+        TourState(inst, seq, mask[:-1])
