@@ -86,7 +86,8 @@ def decoding(checkpoint: str | None) -> pd.DataFrame:
     solvers = {sp.label: make_solver("nco", **sp.params) for sp in specs[:-1]}
     t = timings(solvers, insts)
     scale = [load_instance(p) for p in instance_files(str(INSTANCES_DIR / "scale" / "scale-validation"))]
-    greedy = make_solver("nco", **({"checkpoint": checkpoint} if checkpoint else {}))
+    greedy = make_solver("nco", starts=1, reorder=False,
+                         **({"checkpoint": checkpoint} if checkpoint else {}))
     greedy.solve(scale[0], seed=0)
     t1000 = []
     for inst in tqdm(scale, desc="1,000 nodes"):

@@ -31,7 +31,7 @@ from solvers.local_search import best_order, polish
 
 DEFAULT_CHECKPOINT = Path(str(resources.files(__package__) / "checkpoints" / "nco.pt"))
 INFERENCE_THREADS = 1
-DEFAULT_STARTS = 2  # chosen on validation (docs/nco.md, results/bench/nco_decoding.csv)
+DEFAULT_STARTS = 1  # chosen on validation (docs/nco.md, results/bench/nco_decoding.csv)
 DEFAULT_REORDER = True
 
 
@@ -90,7 +90,7 @@ class NcoGreedy(CheckpointSolver):
     policy is exactly invariant to rotations and mirrors, so symmetric views would repeat one
     rollout). ``reorder=True`` then puts the chosen beams in the best order that relocation,
     2-opt and or-opt reach (the set stays the network's; ``extras['rollout_*']`` keep the
-    rollout). The default, ``starts = 2`` with the reorder, is the lowest validation gap within
+    rollout). The default, ``starts = 1`` with the reorder, is the lowest validation gap within
     0.1 s per 100-node instance idle and 0.2 s beside a busy loop
     (``scripts/bench_nco.py decoding``). A wall limit is checked after every step."""
 
