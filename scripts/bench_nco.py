@@ -8,7 +8,7 @@ the runner (objectives: mean gap to the best known, share below the heuristic), 
 time on 20 of them, on one core idle and beside one busy-loop process (a timing study, labelled
 so: medians over 3 interleaved blocks), plus the greedy decode at 1,000 nodes, N = 50 (the 20
 scale-validation instances). The default of ``solvers/nco.py`` is the lowest mean gap among the
-settings whose median is <= 0.1 s idle and <= 0.2 s beside the busy loop (the issue's targets);
+settings whose median is <= 0.1 s idle and <= 0.2 s beside the busy loop (the time targets);
 the script prints which.
 
 ``architecture``: the same greedy measurements for several checkpoints (the heavy decoder and the

@@ -56,7 +56,14 @@ from ckboo.bounds.solver_free import instance_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
-from ckboo.core.registry import Solver, SolverParameterError, checked_float, checked_int, register
+from ckboo.core.registry import (
+    Solver,
+    SolverParameterError,
+    checked_bool,
+    checked_float,
+    checked_int,
+    register,
+)
 from ckboo.core.solution import Solution, make_solution
 from ckboo.core.stop import Stop, Tracker
 from ckboo.core.threads import job_threads
@@ -328,8 +335,7 @@ class CpSatSolver(Solver):
                                        f"got {relaxation!r}")
         for flag, v in (("hint", hint), ("coupling", coupling), ("use_bound", use_bound),
                         ("fixing", fixing), ("profile", profile)):
-            if not isinstance(v, bool):
-                raise SolverParameterError(f"solver 'cpsat': {flag} must be true or false, got {v!r}")
+            checked_bool(self.name, flag, v)
         self.formulation = formulation
         self.workers = None if workers is None else checked_int(self.name, "workers", workers, 1, 256)
         self.hint = hint

@@ -26,7 +26,7 @@ import numpy as np
 
 from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
-from ckboo.core.registry import SolverParameterError, checked_float, checked_int, register
+from ckboo.core.registry import checked_bool, checked_float, checked_int, register
 from ckboo.core.solution import Solution, make_solution
 from ckboo.core.stop import NO_LIMIT, Stop
 from ckboo.core.threads import torch_threads
@@ -120,10 +120,7 @@ class DqnGreedy(CheckpointSolver):
                  reorder: bool = True) -> None:
         self.checkpoint = _checkpoint_path(checkpoint)
         self.augment = checked_int(self.name, "augment", augment, 1, 1024)
-        if not isinstance(reorder, bool):
-            raise SolverParameterError(f"solver {self.name!r}: reorder must be true or false, "
-                                       f"got {reorder!r}")
-        self.reorder = reorder
+        self.reorder = checked_bool(self.name, "reorder", reorder)
         _network(self.checkpoint)  # loaded once, outside the timed solve; a bad file raises here
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ckboo.core.instance import Instance
 from ckboo.core.objective import evaluate
-from ckboo.core.registry import SolverParameterError, checked_int, register
+from ckboo.core.registry import checked_bool, checked_int, register
 from ckboo.core.solution import Solution, make_solution
 from ckboo.core.stop import NO_LIMIT, Stop
 from ckboo.core.threads import torch_threads
@@ -102,10 +102,7 @@ class NcoGreedy(CheckpointSolver):
                  reorder: bool = DEFAULT_REORDER) -> None:
         self.checkpoint = _path(checkpoint)
         self.starts = checked_int(self.name, "starts", starts, 1, 256)
-        if not isinstance(reorder, bool):
-            raise SolverParameterError(f"solver {self.name!r}: reorder must be true or false, "
-                                       f"got {reorder!r}")
-        self.reorder = reorder
+        self.reorder = checked_bool(self.name, "reorder", reorder)
         _loaded(self.checkpoint)  # a bad file raises here, before any work
 
     def solve(self, instance: Instance, stop: Stop = NO_LIMIT, seed: int = 0) -> Solution:

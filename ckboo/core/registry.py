@@ -65,6 +65,14 @@ def checked_int(solver: str, name: str, value: Any, lo: int, hi: int) -> int:
     return int(value)
 
 
+def checked_bool(solver: str, name: str, value: Any) -> bool:
+    """``value`` if it is true or false, or a :class:`SolverParameterError` naming it (1, 0 and
+    "yes" are refused: a sweep file's typo must not pass as a flag)."""
+    if not isinstance(value, bool):
+        raise SolverParameterError(f"solver {solver!r}: {name} must be true or false, got {value!r}")
+    return value
+
+
 def checked_float(solver: str, name: str, value: Any, lo: float, hi: float,
                   *, open_low: bool = False) -> float:
     """``value`` as a finite float in [lo, hi] ((lo, hi] with ``open_low``), or a

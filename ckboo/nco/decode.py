@@ -102,6 +102,12 @@ class _Scorer:
         return out[:, 2:].numpy()
 
 
+def _raise_heat(heat: np.ndarray, cand: np.ndarray, logits: np.ndarray) -> None:
+    """heat[cand] = max(heat[cand], the step's probabilities) (illegal candidates: -inf, 0)."""
+    e = np.exp(logits - logits.max())
+    np.maximum.at(heat, cand, e / e.sum())
+
+
 @torch.inference_mode()
 def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
              deadline: float | None = None, prob: Problem | None = None,
@@ -120,8 +126,7 @@ def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
     if starts > 1:
         logits = np.where(ok, score([first], [(cand, ok)])[0, :cand.size], -np.inf)
         if heat is not None and np.isfinite(logits).any():
-            e = np.exp(logits - logits.max())
-            np.maximum.at(heat, cand, e / e.sum())
+            _raise_heat(heat, cand, logits)
         order = [int(i) for i in np.argsort(-logits, kind="stable") if np.isfinite(logits[i])]
         for i in order[:starts]:
             r = Reduced(prob)
@@ -143,8 +148,7 @@ def rollouts(net: NcoPolicy | NcoLightPolicy, inst: Instance, starts: int = 1,
                 reds[reds.index(r)] = None
                 continue
             if heat is not None:
-                e = np.exp(row - row.max())
-                np.maximum.at(heat, c, e / e.sum())
+                _raise_heat(heat, c, row)
             r.add(int(c[int(np.argmax(row))]))
     return [None if r is None else list(r.prefix) for r in reds]
 

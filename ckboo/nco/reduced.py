@@ -39,6 +39,12 @@ def squash(x: np.ndarray) -> np.ndarray:
     return np.sign(x) * np.log1p(np.abs(x))
 
 
+def cost_rank(cost: np.ndarray) -> np.ndarray:
+    """Each entry's rank among ``cost`` (ties by position), centred in (0, 1): a feature that
+    keeps the order of costs whatever their scale."""
+    return (np.argsort(np.argsort(cost, kind="stable"), kind="stable") + 0.5) / max(cost.size, 1)
+
+
 @dataclass
 class Problem:
     """The instance's matrices in float64 and in the network's cost unit (sigma)."""
@@ -99,23 +105,23 @@ class Reduced:
         """Each node's own cost in the reduced instance: dose term + spread against the prefix."""
         return self.p.score + self.spread_to_prefix
 
+    def _legs_and_within(self, path: Sequence[int], beams: Sequence[int]) -> float:
+        """The legs along ``path`` and the spread among ``beams`` (each pair once)."""
+        legs = float(sum(self.p.dist[a, b] for a, b in zip(path[:-1], path[1:], strict=True)))
+        s = np.asarray(beams, dtype=np.int64)
+        return legs + (float(np.triu(self.p.spread[np.ix_(s, s)], k=1).sum()) if s.size else 0.0)
+
     def prefix_cost(self) -> float:
         """Legs from home to the current node, dose terms and spread within the prefix."""
         path = [self.p.inst.home, *self.prefix]
-        legs = float(sum(self.p.dist[a, b] for a, b in zip(path[:-1], path[1:], strict=True)))
-        s = np.asarray(self.prefix, dtype=np.int64)
-        within = float(np.triu(self.p.spread[np.ix_(s, s)], k=1).sum()) if s.size else 0.0
-        return legs + float(self.p.score[s].sum()) + within
+        return self._legs_and_within(path, self.prefix) + float(self.p.score[self.prefix].sum())
 
     def reduced_cost(self, suffix: Sequence[int]) -> float:
         """The objective of ``suffix`` in the reduced instance (inf over a forbidden leg)."""
         inst = self.p.inst
         path = [self.current, *suffix] + ([inst.home] if inst.return_home else [])
-        legs = float(sum(self.p.dist[a, b] for a, b in zip(path[:-1], path[1:], strict=True)))
-        s = np.asarray(suffix, dtype=np.int64)
-        own = float(self.node_cost()[s].sum())
-        within = float(np.triu(self.p.spread[np.ix_(s, s)], k=1).sum())
-        return legs + own + within
+        own = float(self.node_cost()[np.asarray(suffix, dtype=np.int64)].sum())
+        return self._legs_and_within(path, suffix) + own
 
     def window(self, size: int, must: int | None = None) -> np.ndarray:
         """The remaining nodes nearest the current one (by leg cost; forbidden legs last), at
@@ -153,7 +159,7 @@ def step_tokens(red: Reduced, cand: np.ndarray, pairs: bool = True
     tok[2:, 2] = squash(cost)
     tok[2:, 3] = squash(np.where(ok_c, leg_c, 0.0) / p.sigma)
     tok[2:, 4] = squash(np.where(ok_h, leg_h, 0.0) / p.sigma) if inst.return_home else 0.0
-    tok[2:, 5] = (np.argsort(np.argsort(cost, kind="stable"), kind="stable") + 0.5) / max(k, 1)
+    tok[2:, 5] = cost_rank(cost)
     tok[2:, 6] = ok_c
     tok[2:, 7] = ok_h
     n_left = red.beams_left
@@ -187,7 +193,7 @@ def static_tokens(p: Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     tok = np.zeros((n, N_STATIC))
     tok[h, 0] = 1.0
     tok[:, 1] = squash(cost)
-    tok[:, 2] = (np.argsort(np.argsort(cost, kind="stable"), kind="stable") + 0.5) / n
+    tok[:, 2] = cost_rank(cost)
     tok[:, 3] = squash(np.where(ok_h, leg_h, 0.0) / p.sigma) if inst.return_home else 0.0
     tok[:, 4] = ok_h | (not inst.return_home)
     g = np.concatenate([[inst.n_beams / 50.0, float(inst.return_home)], squash(p.global_scales)])

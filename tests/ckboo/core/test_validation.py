@@ -357,6 +357,8 @@ BAD_PARAMS = {
     "nan temperature": ("dqn-search", {"tau": float("nan")}, "tau must be a finite number"),
     "zero scale": ("cpsat", {"scale": 0}, "scale must be in [1, 1e+12]"),
     "string flag": ("cpsat", {"hint": "no"}, "hint must be true or false"),
+    "integer flag": ("dqn", {"reorder": 1}, "reorder must be true or false, got 1"),
+    "word flag": ("nco", {"reorder": "yes"}, "reorder must be true or false, got 'yes'"),
     "zero workers": ("cpsat", {"workers": 0}, "workers must be in [1, 256]"),
 }
 
