@@ -12,7 +12,8 @@ labelled so; the suite's results are decided by work budgets elsewhere).
 the C nodes its policy rated most likely, NeuroLKH-style), measured against the plain scan; the
 size is chosen on scale-validation and then given alone for the test sets. A row with no answer within its
 budget counts as a loss: its gap is shown as missing and counted in ``answered``. Writes
-``results/bench/scale_study.csv`` (rows of the sets run replace their old rows) and
+``results/bench/scale_study.csv`` (rows of the sets run replace their old rows), every row with
+its sequence in ``scale_study_rows.csv`` (each objective recomputes from it and the instance file) and
 ``scale_study.png`` (mean gap to the best known against the budget, per set).
 """
 
@@ -68,7 +69,9 @@ def run_set(name: str, candidates: tuple[int, ...] = ()) -> pd.DataFrame:
         rows.append({"set": name, "instance": job.instance.name, "method": job.method,
                      "budget_s": job.stop.time_limit_s, "objective": obj,
                      "gap_pct": 100 * (obj / best[job.instance.name] - 1),
-                     "exec_time_s": out.exec_time_s, "cpu": platform.processor() or platform.machine()})
+                     "exec_time_s": out.exec_time_s, "cpu": platform.processor() or platform.machine(),
+                     "sequence": "" if sol is None or sol.sequence is None
+                     else " ".join(map(str, sol.sequence))})
     return pd.DataFrame(rows)
 
 
@@ -86,7 +89,14 @@ def plot(summary: pd.DataFrame, path: Path) -> None:
         for m in dict.fromkeys(summary["method"]):
             r = summary[(summary.set == s) & (summary.method == m)].sort_values("budget_s")
             if len(r):
-                ax.plot(r["budget_s"], r["mean_gap_pct"], marker="o", label=m)
+                line, = ax.plot(r["budget_s"], r["mean_gap_pct"], marker="o", label=m)
+                part = r[r["answered"] < r["instances"]]  # a mean over fewer instances: marked
+                ax.scatter(part["budget_s"], part["mean_gap_pct"], s=90, facecolors="white",
+                           edgecolors=line.get_color(), zorder=3)
+                for _, q in part.iterrows():
+                    ax.annotate(f"{int(q['answered'])}/{int(q['instances'])} answered",
+                                (q["budget_s"], q["mean_gap_pct"]), textcoords="offset points",
+                                xytext=(6, 4), fontsize=7, color=line.get_color())
         ax.set_xscale("log")
         ax.set_title(f"{s} (wall-clock study)")
         ax.set_xlabel("budget per instance (s, one thread)")
@@ -117,6 +127,7 @@ def main() -> None:
     rows = pd.concat([run_set(s, cands) for s in names], ignore_index=True)
     summary = summarize(rows)
     merged = merge_groups(BENCH / "scale_study.csv", summary, "set", "%.6g")
+    merge_groups(BENCH / "scale_study_rows.csv", rows, "set", "%.17g")
     plot(merged, BENCH / "scale_study.png")
     print(summary.to_string(index=False))
 

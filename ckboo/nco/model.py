@@ -134,6 +134,32 @@ class NcoLightPolicy(nn.Module):
         return self.dec(x).squeeze(-1).masked_fill(pad, float("-inf"))
 
 
+@torch.no_grad()
+def grow_from(net: NcoPolicy | NcoLightPolicy, src: NcoPolicy | NcoLightPolicy) -> None:
+    """Start ``net`` as ``src``, the same function, with ``net``'s extra layers (if any) as the
+    identity: why a deeper network can be fine-tuned from a trained one instead of from scratch.
+    The new blocks' output projections and their attention biases start at zero, so each adds
+    nothing until training moves it."""
+    a, b = net.cfg, src.cfg
+    same = ("decoder", "dim", "heads", "ffn", "pair_hidden")
+    if any(getattr(a, f) != getattr(b, f) for f in same) or a.layers < b.layers:
+        raise ValueError(f"cannot grow a network of {b.as_dict()} into {a.as_dict()}: "
+                         f"{', '.join(same)} must match and layers may only grow")
+    state = net.state_dict()
+    last = "encoder.pair.2"
+    for k, v in src.state_dict().items():
+        if k.startswith(last):  # per (layer, head) outputs, layer-major: the old layers first
+            state[k].zero_()
+            state[k][: v.shape[0]] = v
+        else:
+            state[k].copy_(v)
+    for layer in range(b.layers, a.layers):
+        for part in ("out", "ff.2"):
+            state[f"encoder.blocks.{layer}.{part}.weight"].zero_()
+            state[f"encoder.blocks.{layer}.{part}.bias"].zero_()
+    net.load_state_dict(state)
+
+
 def make_policy(cfg: NcoConfig) -> nn.Module:
     if cfg.decoder not in ("heavy", "light"):
         raise ValueError(f"NcoConfig.decoder must be 'heavy' or 'light', got {cfg.decoder!r}")

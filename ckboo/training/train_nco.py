@@ -41,9 +41,9 @@ from ckboo.core.objective import evaluate
 from ckboo.core.paths import INSTANCES_DIR
 from ckboo.core.stop import Stop
 from ckboo.data.nco_family import NCO_FAMILY, NCO_VALIDATION_SEED, NcoFamily, nco_family_instance
-from ckboo.nco.checkpoint import instance_domain_values, save_nco
+from ckboo.nco.checkpoint import instance_domain_values, load_nco, save_nco
 from ckboo.nco.decode import best_rollout, collate, light_inputs
-from ckboo.nco.model import NcoConfig, NcoLightPolicy, NcoPolicy, make_policy
+from ckboo.nco.model import NcoConfig, NcoLightPolicy, NcoPolicy, grow_from, make_policy
 from ckboo.nco.reduced import Problem, Reduced, legal, static_tokens, step_tokens
 from ckboo.training.nco_labels import Label, generate_labels, read_labels
 from solvers.ils import ils_sequence
@@ -85,6 +85,7 @@ class Args:
     domain_sample: int = 300  # family draws whose term scales bound the recorded training domain
     stop_after: int = 0  # > 0: end this sitting after so many updates (checkpointed; --resume goes on)
     resume: bool = False
+    init_from: str = ""  # an nco checkpoint to start from (fine-tuning); extra layers start as the identity
 
     def model_config(self) -> NcoConfig:
         return NcoConfig(dim=self.dim, heads=self.heads, layers=self.layers, ffn=self.ffn,
@@ -253,8 +254,14 @@ def train(a: Args) -> dict:
     cfg = a.model_config()
     net = make_policy(cfg)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=a.weight_decay)
-    start, log, best_score = 0, [], math.inf
-    if a.resume and (out / "state.pt").exists():
+    start, log, best_score, domain = 0, [], math.inf, None
+    resuming = a.resume and (out / "state.pt").exists()
+    if a.init_from and not resuming:
+        try:
+            grow_from(net, load_nco(a.init_from)[0])
+        except (CheckpointError, ValueError) as exc:
+            raise SystemExit(f"--init-from {a.init_from}: {exc}") from None
+    if resuming:
         try:
             st = load_checkpoint_file(out / "state.pt", "nco-state")
         except CheckpointError as exc:
@@ -263,9 +270,11 @@ def train(a: Args) -> dict:
         opt_state = torch.load(out / "optimizer.pt", map_location="cpu", weights_only=True)
         opt.load_state_dict(opt_state)
         start, log, best_score = st.meta["updates"], st.meta["log"], st.meta["best_score"]
+        domain = st.meta.get("domain")  # a state written before it kept the domain: rebuilt
         torch.set_rng_state(st.tensors["torch_rng"])
     val, val_ref, fam, fam_ref = validation_sets(a, out)
-    domain = training_domain(NCO_FAMILY, labels, a.domain_sample)
+    if domain is None:  # about a minute of family draws: once per run, kept in state.pt
+        domain = training_domain(NCO_FAMILY, labels, a.domain_sample)
     stream = torch.utils.data.DataLoader(UpdateStream(labels, a, start), batch_size=None,
                                          num_workers=a.data_workers)
     t0 = time.perf_counter()
@@ -302,7 +311,8 @@ def train(a: Args) -> dict:
             save_checkpoint_file(out / "state.pt", "nco-state", {},
                                  {**{f"net.{k}": v for k, v in net.state_dict().items()},
                                   "torch_rng": torch.get_rng_state()},
-                                 {"updates": u, "log": log, "best_score": best_score})
+                                 {"updates": u, "log": log, "best_score": best_score,
+                                  "domain": domain})
             _save_optimizer(out / "optimizer.pt", opt)
         if sitting_over:
             break

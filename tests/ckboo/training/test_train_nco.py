@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from ckboo.nco.checkpoint import load_nco
+from ckboo.training import train_nco
 from ckboo.training.nco_labels import generate_labels, read_labels
 from ckboo.training.train_nco import Args, train
 
@@ -59,7 +60,7 @@ def test_tiny_training_run_writes_loadable_checkpoints(tiny_run):
     assert {"val_gap_pct", "family_val_gap_pct"} <= set(meta["log"][0])
 
 
-def test_a_run_in_two_sittings_is_the_run_in_one(tiny_run, tmp_path):
+def test_a_run_in_two_sittings_is_the_run_in_one(tiny_run, tmp_path, monkeypatch):
     out, a, _ = tiny_run
     for d in ("one", "two"):
         (tmp_path / d).mkdir()
@@ -67,10 +68,17 @@ def test_a_run_in_two_sittings_is_the_run_in_one(tiny_run, tmp_path):
         (tmp_path / d / "family_val.csv").write_bytes((out / "family_val.csv").read_bytes())
     one = train(Args(**{**a.__dict__, "out": str(tmp_path / "one"), "updates": 6}))
     train(Args(**{**a.__dict__, "out": str(tmp_path / "two"), "updates": 6, "stop_after": 3}))
+
+    def rebuilt(*args, **kwargs):
+        raise AssertionError("the resumed run rebuilt its training domain instead of reading it")
+
+    monkeypatch.setattr(train_nco, "training_domain", rebuilt)
     two = train(Args(**{**a.__dict__, "out": str(tmp_path / "two"), "updates": 6, "resume": True}))
     assert two["updates"] == 6
     for k, v in one["net"].state_dict().items():
         assert torch.equal(v, two["net"].state_dict()[k]), k
+    assert load_nco(tmp_path / "two" / "last.pt")[1]["domain"] == \
+        load_nco(tmp_path / "one" / "last.pt")[1]["domain"]
 
 
 def test_the_light_decoder_trains_too(tiny_run, tmp_path):
@@ -80,3 +88,15 @@ def test_the_light_decoder_trains_too(tiny_run, tmp_path):
     res = train(Args(**{**a.__dict__, "out": str(tmp_path), "decoder": "light"}))
     net, _ = load_nco(tmp_path / "best.pt")
     assert res["updates"] == 4 and net.cfg.decoder == "light"
+
+
+def test_a_run_can_start_from_a_checkpoint_with_more_layers(tiny_run, tmp_path):
+    out, a, _ = tiny_run
+    (tmp_path / "labels.csv").write_bytes((out / "labels.csv").read_bytes())
+    (tmp_path / "family_val.csv").write_bytes((out / "family_val.csv").read_bytes())
+    res = train(Args(**{**a.__dict__, "out": str(tmp_path), "layers": 2, "updates": 2,
+                        "init_from": str(out / "last.pt")}))
+    assert res["updates"] == 2 and load_nco(tmp_path / "last.pt")[0].cfg.layers == 2
+    with pytest.raises(SystemExit, match="init-from.*must match"):
+        train(Args(**{**a.__dict__, "out": str(tmp_path), "dim": 12,
+                      "init_from": str(out / "last.pt")}))
