@@ -14,8 +14,10 @@ from ckboo.core.registry import make_solver
 from ckboo.core.stop import Stop
 from ckboo.data.generator import GeneratorConfig, random_instance
 from ckboo.data.nco_family import NCO_FAMILY, nco_family_instance, nco_held_out_instances
-from ckboo.nco.checkpoint import save_nco
+from ckboo.nco.checkpoint import load_nco, save_nco
+from ckboo.nco.decode import rollouts
 from ckboo.nco.model import NcoConfig, make_policy
+from ckboo.nco.reduced import Problem
 from ckboo.training.train_nco import training_domain
 from solvers.local_search import TourState
 
@@ -63,11 +65,16 @@ def test_more_starts_reorder_and_polish_never_worse(ckpt):
 
 
 def test_wall_limit_counts_the_decoding(ckpt):
+    """A limit of a third of the rollouts' own time on this machine (hosts differ threefold)."""
     inst = nco_held_out_instances("M-2000", 1)[0]
     solver = make_solver("nco", checkpoint=ckpt, starts=8)
+    net, prob = load_nco(ckpt)[0], Problem.of(inst)
     t0 = time.perf_counter()
-    s = solver.solve(inst, Stop(time_limit_s=0.2), 0)
-    assert time.perf_counter() - t0 <= 1.1 * 0.2 + 0.5
+    rollouts(net, inst, 8, prob=prob)
+    limit = (time.perf_counter() - t0) / 3
+    t0 = time.perf_counter()
+    s = solver.solve(inst, Stop(time_limit_s=limit), 0)
+    assert time.perf_counter() - t0 <= 1.1 * limit + 0.5
     assert s.status == "unknown" and "wall limit" in s.extras["reason"]
 
 

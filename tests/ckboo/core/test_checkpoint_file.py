@@ -134,6 +134,8 @@ def test_legacy_file_is_refused_with_the_conversion_command_and_converts_exactly
 
 
 def test_shipped_network_gives_the_q_values_it_gave_before_conversion():
+    """The values were recorded on one CPU; another vector width (AVX2 against AVX-512) sums
+    in another order, so they agree to float32 rounding, and every greedy decision exactly."""
     ref = json.loads((DATA / "dqn_shipped_q.json").read_text())["q"]
     net, _ = load_checkpoint(DEFAULT_CHECKPOINT)
     with torch.inference_mode():
@@ -142,5 +144,7 @@ def test_shipped_network_gives_the_q_values_it_gave_before_conversion():
             static = net.static_inputs(env.d)
             for want in steps:
                 q = net(env.state(), static)
-                assert q[0].tolist() == want
+                want_t = torch.tensor(want, dtype=q.dtype)
+                torch.testing.assert_close(q[0], want_t, rtol=1e-5, atol=1e-5)
+                assert int(q[0].argmax()) == int(want_t.argmax())
                 env.step(q.argmax(dim=1))
