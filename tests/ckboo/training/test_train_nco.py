@@ -52,6 +52,12 @@ def tiny_run(tmp_path_factory):
     return out, a, train(a)
 
 
+def _copy_labels(src, dst):
+    """A new run folder with the tiny run's labels and in-family references (none recomputed)."""
+    for name in ("labels.csv", "family_val.csv"):
+        (dst / name).write_bytes((src / name).read_bytes())
+
+
 def test_tiny_training_run_writes_loadable_checkpoints(tiny_run):
     out, a, res = tiny_run
     assert res["updates"] == 4 and len(res["log"]) == 2
@@ -64,8 +70,7 @@ def test_a_run_in_two_sittings_is_the_run_in_one(tiny_run, tmp_path, monkeypatch
     out, a, _ = tiny_run
     for d in ("one", "two"):
         (tmp_path / d).mkdir()
-        (tmp_path / d / "labels.csv").write_bytes((out / "labels.csv").read_bytes())
-        (tmp_path / d / "family_val.csv").write_bytes((out / "family_val.csv").read_bytes())
+        _copy_labels(out, tmp_path / d)
     one = train(Args(**{**a.__dict__, "out": str(tmp_path / "one"), "updates": 6}))
     train(Args(**{**a.__dict__, "out": str(tmp_path / "two"), "updates": 6, "stop_after": 3}))
 
@@ -83,8 +88,7 @@ def test_a_run_in_two_sittings_is_the_run_in_one(tiny_run, tmp_path, monkeypatch
 
 def test_the_light_decoder_trains_too(tiny_run, tmp_path):
     out, a, _ = tiny_run
-    (tmp_path / "labels.csv").write_bytes((out / "labels.csv").read_bytes())
-    (tmp_path / "family_val.csv").write_bytes((out / "family_val.csv").read_bytes())
+    _copy_labels(out, tmp_path)
     res = train(Args(**{**a.__dict__, "out": str(tmp_path), "decoder": "light"}))
     net, _ = load_nco(tmp_path / "best.pt")
     assert res["updates"] == 4 and net.cfg.decoder == "light"
@@ -92,8 +96,7 @@ def test_the_light_decoder_trains_too(tiny_run, tmp_path):
 
 def test_a_run_can_start_from_a_checkpoint_with_more_layers(tiny_run, tmp_path):
     out, a, _ = tiny_run
-    (tmp_path / "labels.csv").write_bytes((out / "labels.csv").read_bytes())
-    (tmp_path / "family_val.csv").write_bytes((out / "family_val.csv").read_bytes())
+    _copy_labels(out, tmp_path)
     res = train(Args(**{**a.__dict__, "out": str(tmp_path), "layers": 2, "updates": 2,
                         "init_from": str(out / "last.pt")}))
     assert res["updates"] == 2 and load_nco(tmp_path / "last.pt")[0].cfg.layers == 2
