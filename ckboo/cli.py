@@ -49,7 +49,14 @@ from ckboo.planning.structure_map import StructureMap, StructureMapError
 from ckboo.report.agreement import ReferenceFolderError, check_reference, compare_results
 from ckboo.report.tables import format_table1, write_csv
 from ckboo.runner.executors import DEFAULT_SAFETY_CAP_S, OVERRUN_GRACE_S
-from ckboo.runner.run import SelectionError, SolverSpec, check_solver_names, instance_files, patient_files
+from ckboo.runner.run import (
+    SelectionError,
+    SolverSpec,
+    check_solver_names,
+    default_solver_names,
+    instance_files,
+    patient_files,
+)
 from ckboo.runner.sweep import SweepError, load_sweep
 
 PAPER_EXACT_TIME_LIMIT = 3600.0
@@ -79,12 +86,14 @@ def compare_parser(prog: str = "ckboo compare") -> argparse.ArgumentParser:
                         "beside --patients/--instances (see 'ckboo import-dicom --help')")
     add_import_options(p)
     p.add_argument("--solvers", metavar="NAME,...",
-                   help=f"solvers to run (default: all registered: {', '.join(solver_names())})")
+                   help=f"solvers to run (default: {', '.join(default_solver_names())}; also "
+                        f"registered, wall-clock only: {', '.join(_wall_clock_only()) or 'none'})")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="S > 0: a wall-clock study, every solver gets S seconds instead of its "
                         "work budget (results then depend on the machine's speed and load)")
     p.add_argument("--exact-time-limit", type=float, default=None, metavar="S",
-                   help="S > 0: wall-clock limit of the exact solver only (cpsat), seconds")
+                   help="S > 0: wall-clock limit of the exact solvers only (cpsat; highs where "
+                        "named), seconds")
     p.add_argument("--paper", action="store_true",
                    help=f"the paper's budget: the exact solver runs {PAPER_EXACT_TIME_LIMIT:g} s per "
                         "patient (its Gurobi limit); about 3 h for the three patients")
@@ -201,8 +210,13 @@ def check_compare_args(args: argparse.Namespace) -> None:
                          "and --paper")
 
 
+def _wall_clock_only() -> list[str]:
+    return sorted(set(solver_names()) - set(default_solver_names()))
+
+
 def solver_specs(args: argparse.Namespace) -> list[SolverSpec]:
-    names = [s.strip() for s in args.solvers.split(",") if s.strip()] if args.solvers else solver_names()
+    names = ([s.strip() for s in args.solvers.split(",") if s.strip()] if args.solvers
+             else default_solver_names())
     names = list(dict.fromkeys(names))  # a name given twice runs once
     check_solver_names(names)
     exact = set(solvers_with_role("exact"))

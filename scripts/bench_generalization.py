@@ -82,7 +82,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts be
 RESULTS_DIR = REPO_ROOT / "results"
 
 # nco's own greedy rollout (one start, no reorder) is a row of its own: its default decoding
-# (two starts and the reorder) is the ``nco`` row
+# (one start and the reorder, solvers/nco.py) is the ``nco`` row
 NCO_GREEDY = "nco (greedy)"
 METHODS = ("dqn", "dqn-search", "nco", NCO_GREEDY, "nco-search", "heuristic", "heuristic-ls", "ils",
            "random")

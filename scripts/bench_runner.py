@@ -28,12 +28,11 @@ import pandas as pd
 
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.paths import INSTANCES_DIR
-from ckboo.core.registry import solver_names
 from ckboo.report.tables import table1
 from ckboo.runner.bench import busy_loop
 from ckboo.runner.dask_local import local_dask_cluster
 from ckboo.runner.executors import DaskExecutor, ProcessExecutor, SerialExecutor
-from ckboo.runner.run import SolverSpec, load_all, make_jobs, run
+from ckboo.runner.run import SolverSpec, default_solver_names, load_all, make_jobs, run
 from ckboo.runner.store import JobStore
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # the checkout these scripts belong to
@@ -90,13 +89,13 @@ def main() -> None:
 
     # 2. default budgets, idle vs one busy-loop process beside
     few = items[: a.load_instances]
-    all_specs = [SolverSpec(n) for n in solver_names()]
+    all_specs = [SolverSpec(n) for n in default_solver_names()]
     ljobs = make_jobs(few, all_specs, [0])
     idle, ti = timed(ljobs, SerialExecutor())
     with busy_loop(settle_s=0.0):
         busy, tb = timed(ljobs, SerialExecutor())
     same = key_table(idle, few).equals(key_table(busy, few))
-    note(f"default budgets, {len(ljobs)} jobs ({', '.join(solver_names())}): idle", round(ti, 1), "s")
+    note(f"default budgets, {len(ljobs)} jobs ({', '.join(default_solver_names())}): idle", round(ti, 1), "s")
     note("same jobs with a busy-loop process beside", round(tb, 1), "s")
     note("idle and busy: identical objectives and sequences", same, target="identical", met=same)
 

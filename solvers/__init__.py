@@ -6,7 +6,18 @@ worker process (local or Dask) that imports ``solvers`` registers them too."""
 import importlib
 import os
 
-from solvers import clinical, cpsat, dqn, heuristic, heuristic_ls, ils, nco, random_sampling, routing  # noqa: F401  (registration)
+from solvers import (  # noqa: F401  (registration)
+    clinical,
+    cpsat,
+    dqn,
+    heuristic,
+    heuristic_ls,
+    highs_mip,
+    ils,
+    nco,
+    random_sampling,
+    routing,
+)
 
 PLUGINS_ENV = "CKBOO_PLUGINS"
 

@@ -69,11 +69,14 @@ from ckboo.core.code_version import cached_code_version
 from ckboo.core.instance import Instance
 
 MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
+# dual simplex iterations a reported bound may take: 100-node sets need about 5,000, 125 nodes
+# with N = 62 about 19,000, but a degenerate 128-node LP ran for over 15 minutes unfinished
+REPORTING_LP_ITERATIONS = 200_000
 CACHE_DIR = user_cache_dir("bounds")  # a bound is recomputed from the instance on a miss
 
 
 @dataclass(frozen=True)
-class _Layout:
+class PairLayout:
     """Where each kind of variable sits in v = [y, Y, X, h, e], and which beams it joins
     (indices into ``beams``, the instance's beam node ids)."""
 
@@ -93,7 +96,7 @@ class _Layout:
     nv: int
 
 
-def _layout(inst: Instance) -> _Layout:
+def pair_layout(inst: Instance) -> PairLayout:
     B = inst.beam_nodes
     n = len(B)
     iu, ju = np.triu_indices(n, 1)
@@ -108,14 +111,14 @@ def _layout(inst: Instance) -> _Layout:
     closed = bool(inst.return_home)
     ne = 0 if closed else n
     oy, oY, oX, oh, oe = 0, n, n + npair, n + npair + nx, n + npair + nx + nh
-    return _Layout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
+    return PairLayout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
                    oy, oY, oX, oh, oe, oe + ne)
 
 
 def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
-    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e] (see :class:`_Layout`), every
+    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e] (see :class:`PairLayout`), every
     variable in [0, 1]."""
-    lay = _layout(inst)
+    lay = pair_layout(inst)
     B, home, N = inst.beam_nodes, inst.home, inst.n_beams
     n = len(B)
     iu, ju, xi, xj, hb = lay.iu, lay.ju, lay.xi, lay.xj, lay.hb
@@ -232,7 +235,41 @@ def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.nda
     return c, A, np.r_[np.full(b_ub.size, -np.inf), b_eq], np.r_[b_ub, b_eq]
 
 
-def _new_highs():
+def pair_program(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray, PairLayout]:
+    """The pair LP as (c, A, lo, hi, layout), lo <= A v <= hi, 0 <= v <= 1: with y, X, h and e
+    integral and the subtours cut off it is the paper's program, linearized (the ``highs``
+    solver's model)."""
+    return (*_rows(inst), pair_layout(inst))
+
+
+def sequence_point(inst: Instance, lay: PairLayout, sequence: list[int] | tuple[int, ...]) -> np.ndarray:
+    """The 0/1 point v of a sequence (its beams, their pairs, its undirected edges, its end):
+    feasible for every row of the model, of cost c'v <= its objective (each edge is charged at
+    its cheaper allowed direction; equal where legs are symmetric). N >= 2: a closed path of one
+    beam uses its home edge twice, which no 0/1 point holds (the model enumerates N = 1)."""
+    if len(sequence) < 2:
+        raise ValueError(f"sequence_point: a sequence of {len(sequence)} beam(s) has no point; N >= 2")
+    pos = {int(b): k for k, b in enumerate(lay.beams)}
+    n = lay.beams.size
+    v = np.zeros(lay.nv)
+    idx = np.array([pos[int(s)] for s in sequence], dtype=np.int64)
+    v[lay.oy + idx] = 1.0
+    chosen = np.zeros(n, dtype=bool)
+    chosen[idx] = True
+    v[lay.oY:lay.oX] = (chosen[lay.iu] & chosen[lay.ju]).astype(float)
+    edge_of = {(int(i), int(j)): q for q, (i, j) in enumerate(zip(lay.xi, lay.xj, strict=True))}
+    for a, b in zip(idx[:-1], idx[1:], strict=True):
+        v[lay.oX + edge_of[(min(a, b), max(a, b))]] = 1.0
+    home_of = {int(b): k for k, b in enumerate(lay.hb)}
+    ends = [idx[0], idx[-1]] if lay.closed else [idx[0]]
+    for b in ends:
+        v[lay.oh + home_of[int(b)]] += 1.0
+    if not lay.closed:
+        v[lay.oe + idx[-1]] = 1.0
+    return v
+
+
+def new_highs():
     """``highspy.Highs()`` without its banner: highspy 1.16 prints two lines to the process's
     stdout (fd 1, below Python) in the constructor, before ``output_flag`` can be set (HiGHS
     issues 1702, 2749), once per process: in every worker of a sweep. fd 1 points at
@@ -251,15 +288,11 @@ def _new_highs():
     return h
 
 
-def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
-    """A HiGHS instance holding the LP: one thread, fixed seed, dual simplex (deterministic, and
-    warm-started from its basis when cut rows are added)."""
+def highs_lp(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
+    """min c'v over lo <= A v <= hi, 0 <= v <= 1, as a ``highspy.HighsLp`` (the pair LP here,
+    the ``highs`` solver's MIP once it sets integrality)."""
     import highspy
 
-    h = _new_highs()
-    for k, v in (("output_flag", False), ("threads", 1), ("random_seed", 0), ("solver", "simplex"),
-                 ("simplex_strategy", 1)):
-        h.setOptionValue(k, v)
     csc = A.tocsc()
     lp = highspy.HighsLp()
     lp.num_col_, lp.num_row_ = A.shape[1], A.shape[0]
@@ -271,7 +304,17 @@ def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
     lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
     lp.a_matrix_.start_, lp.a_matrix_.index_ = csc.indptr, csc.indices
     lp.a_matrix_.value_ = csc.data
-    h.passModel(lp)
+    return lp
+
+
+def _highs(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray):
+    """A HiGHS instance holding the LP: one thread, fixed seed, dual simplex (deterministic, and
+    warm-started from its basis when cut rows are added)."""
+    h = new_highs()
+    for k, v in (("output_flag", False), ("threads", 1), ("random_seed", 0), ("solver", "simplex"),
+                 ("simplex_strategy", 1)):
+        h.setOptionValue(k, v)
+    h.passModel(highs_lp(c, A, lo, hi))
     return h
 
 
@@ -316,13 +359,13 @@ def _without_a_model(inst: Instance, method: str) -> Bound | None:
 @dataclass(frozen=True)
 class Certificate:
     """The Lagrangian behind a certified bound: its rounded value and the reduced costs
-    c - A' lam of every variable of v (see :class:`_Layout`). For every sequence, with v its
+    c - A' lam of every variable of v (see :class:`PairLayout`). For every sequence, with v its
     0/1 point, objective >= value + sum_k |reduced_k| [v_k differs from the box minimizer
     (0 where reduced_k > 0, 1 where < 0)]: the basis of :func:`fixings`."""
 
     value: float
     reduced: np.ndarray
-    layout: _Layout
+    layout: PairLayout
 
 
 FIXING_FIELDS = ("beams_out", "beams_in", "pairs_out", "pairs_in", "edges_out", "ends_out")
@@ -400,16 +443,19 @@ def fixings(inst: Instance, cert: Certificate, incumbent: float) -> Fixings:
 
 
 def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
-                  deadline: float | None = None) -> Bound:
+                  deadline: float | None = None, iteration_limit: int | None = None) -> Bound:
     """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
     of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
     default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
-    certified value so far. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
-    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline)[0]
+    certified value so far. ``iteration_limit`` caps each solve's dual simplex iterations (a
+    work budget): a solve stopped there still gives a certified, weaker bound, because the
+    certificate holds for any multipliers. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
+    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline, iteration_limit)[0]
 
 
 def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
-                        deadline: float | None = None) -> tuple[Bound, Certificate | None]:
+                        deadline: float | None = None, iteration_limit: int | None = None
+                        ) -> tuple[Bound, Certificate | None]:
     """:func:`pair_lp_bound` and the certificate of its best value (None where no model is
     built or no solve finished). With a ``deadline``, HiGHS is also told the time left."""
     early = _without_a_model(inst, "pair-lp")
@@ -420,7 +466,10 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
     c, A, lo, hi = _rows(inst)
     base_rows = A.shape[0]
     h = _highs(c, A, lo, hi)
+    if iteration_limit is not None:
+        h.setOptionValue("simplex_iteration_limit", int(iteration_limit))
     best, magnitude, lp_obj, rounds, profile = -math.inf, 0.0, math.nan, 0, []
+    stopped = False
     reduced = None
     t0 = time.perf_counter()
     while True:
@@ -437,7 +486,9 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
         if value > best:
             best, magnitude, reduced = value, mag, red
         profile.append((round(time.perf_counter() - t0, 3), round(best, 6)))
-        if rounds >= triangle_rounds or (deadline is not None and time.perf_counter() >= deadline):
+        stopped = h.getModelStatus() == highspy.HighsModelStatus.kIterationLimit
+        if (stopped or rounds >= triangle_rounds
+                or (deadline is not None and time.perf_counter() >= deadline)):
             break
         cuts = _triangle_cuts(inst, np.asarray(sol.col_value), cuts_per_round)
         if cuts.shape[0] == 0:
@@ -451,11 +502,13 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
     if not math.isfinite(best):
         return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())}), None
     detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
+    if stopped:  # the last solve ended at the iteration limit, not at the LP's optimum
+        detail["iteration_limit"] = int(iteration_limit)
     if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
         detail["profile"] = profile
     value = floor_bound(best, magnitude)
     bound = Bound(value, "pair-lp" if not rounds else "pair-lp+triangles", detail)
-    return bound, Certificate(value, reduced, _layout(inst))
+    return bound, Certificate(value, reduced, pair_layout(inst))
 
 
 def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
@@ -463,7 +516,9 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
     solver: the pair LP or the solver-free bounds of :mod:`ckboo.bounds.solver_free`, whichever is higher.
 
     A few seconds per 100-node instance, so the value is cached on disk, keyed by the instance's
-    content, this code and HiGHS's version (``cache_dir=None``: no cache)."""
+    content, this code and HiGHS's version (``cache_dir=None``: no cache). The LP gets
+    ``REPORTING_LP_ITERATIONS`` dual simplex iterations, a work budget, so that one degenerate
+    LP cannot hold up a table; stopped there it still reports a certified value."""
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{_cache_key(inst)}.json"
@@ -472,7 +527,7 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
             return Bound(float(d["value"]), str(d["method"]), dict(d.get("detail", {})))
         except (OSError, ValueError, KeyError, TypeError):
             pass  # absent or unreadable: recompute (the write below is atomic)
-    a, b = instance_bound(inst), pair_lp_bound(inst)
+    a, b = instance_bound(inst), pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS)
     best = b if b.value > a.value else a
     if path is not None:
         write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,
@@ -581,4 +636,4 @@ def sdp_certificate(inst: Instance, max_iter: int = 200, time_limit_s: float | N
     bound = Bound(floor_bound(value, magnitude), "pair-sdp",
                   {"status": str(sol.status), "solver_objective": float(sol.obj_val),
                    "iterations": int(sol.iterations)})
-    return bound, Certificate(bound.value, red, _layout(inst))
+    return bound, Certificate(bound.value, red, pair_layout(inst))

@@ -103,6 +103,13 @@ def load_all(paths: Sequence[Path]) -> list[LoadedInstance]:
     return out
 
 
+def default_solver_names() -> list[str]:
+    """What ``compare.py`` runs without ``--solvers``: every registered solver whose default
+    budget is work, not a wall clock (the same tables idle or loaded). A wall-clock-only solver
+    (``highs``) runs where it is named."""
+    return [n for n in solver_names() if solver_class(n).default_stop.kind != "time"]
+
+
 def check_solver_names(names: Sequence[str]) -> list[str]:
     known = solver_names()
     unknown = [n for n in names if n not in known]

@@ -105,6 +105,23 @@ def test_pair_lp_below_every_best_known_on_ten_validation_instances():
         assert v <= r.objective
 
 
+@pytest.mark.parametrize("seed,nb,N,K,rh,nf", CASES[:6])
+def test_an_iteration_limit_gives_a_weaker_certified_bound_and_says_so(seed, nb, N, K, rh, nf):
+    """Stopped early, the dual simplex's multipliers are not optimal, but the certificate holds
+    for any multipliers: the value stays below the optimum and the full LP, is the same on every
+    run (a work budget), and its detail names the limit."""
+    inst = _small(seed, nb, N, K, rh, nf)
+    opt, full = brute_force_optimum(inst), pair_lp_bound(inst)
+    if not (math.isfinite(opt) and math.isfinite(full.value)):
+        pytest.skip("infeasible case")
+    short = pair_lp_bound(inst, iteration_limit=3)
+    assert short == pair_lp_bound(inst, iteration_limit=3)
+    assert short.value <= full.value + 1e-9 and short.value <= opt + 1e-12
+    assert short.detail.get("iteration_limit") == 3
+    assert "iteration_limit" not in full.detail
+    assert pair_lp_bound(inst, iteration_limit=10**6) == full  # a limit not reached changes nothing
+
+
 def test_reporting_bound_is_cached_by_content_and_recovers_from_a_bad_file(tmp_path):
     inst = _small(3, 9, 4, 0.002, False, 6)
     first = reporting_bound(inst, cache_dir=tmp_path)
