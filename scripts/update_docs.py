@@ -14,7 +14,8 @@ in README.md (one row per method over the patients) and between ``<!-- results:b
 docs/results.md, the scaling table (``scaling:``) from ``scripts/bench_scaling.py``'s CSV, the
 exact benchmark (``exact:``) from the ``sweeps/exact600.toml`` run, and the generalization table
 (``generalization:``) from ``scripts/bench_generalization.py`` (the same table report.md shows)
-and its augmentation table (``augment:``).
+and its augmentation table (``augment:``); from the same CSV, ``nco``'s rows against its targets
+into docs/nco.md (``nco:``).
 """
 
 from __future__ import annotations
@@ -205,6 +206,40 @@ def headline_markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+NCO_GREEDY_TARGET, NCO_DEFAULT_IN_RANGE, NCO_DEFAULT_HELD_OUT, NCO_BELOW_HEURISTIC = 0.02, 0.01, 0.02, 0.95
+
+
+def nco_markdown(g: pd.DataFrame) -> str:
+    """``nco``'s rows of the generalization benchmark against its targets: greedy within 2 % of
+    the best known and below the heuristic on 95 % of each set's instances; the default decoding
+    within 1 % in range and 2 % held out."""
+    def mark(ok: bool) -> str:
+        return "yes" if ok else "**no**"
+
+    lines = ["| set | n | for nco | greedy: gap | below heuristic | default: gap | below heuristic "
+             "| greedy <= 2 % | default within target |",
+             "|:--|--:|:--|--:|--:|--:|--:|:--|:--|"]
+    met = {"greedy": 0, "default": 0, "below": 0}
+    sets = list(dict.fromkeys(g["set"]))
+    for name in sets:
+        part = g[g["set"] == name].set_index("method")
+        gr, de = part.loc["nco (greedy)"], part.loc["nco"]
+        rng = str(part["nco_range"].iloc[0])
+        target = NCO_DEFAULT_IN_RANGE if rng == "in-range" else NCO_DEFAULT_HELD_OUT
+        ok_g, ok_d = gr["mean_gap"] <= NCO_GREEDY_TARGET, de["mean_gap"] <= target
+        met["greedy"] += ok_g
+        met["default"] += ok_d
+        met["below"] += gr["beats_heuristic"] >= NCO_BELOW_HEURISTIC
+        lines.append(f"| {name} | {int(gr['n_instances'])} | {rng} | {100 * gr['mean_gap']:.2f} % | "
+                     f"{100 * gr['beats_heuristic']:.0f} % | {100 * de['mean_gap']:.2f} % | "
+                     f"{100 * de['beats_heuristic']:.0f} % | {mark(ok_g)} | "
+                     f"{mark(ok_d)} ({100 * target:.0f} %) |")
+    lines += ["", f"Greedy within 2 % on {met['greedy']} of {len(sets)} sets, below the heuristic on "
+                  f">= 95 % of the instances on {met['below']}; the default within its target on "
+                  f"{met['default']}."]
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", type=Path, help="a ckboo compare output folder")
@@ -214,6 +249,8 @@ def main() -> None:
     p.add_argument("--exact", type=Path, help="the exact benchmark's ckboo compare folder")
     p.add_argument("--generalization", type=Path, help="scripts/bench_generalization.py's CSV")
     p.add_argument("--augment", type=Path, help="its augmentation CSV (dqn_augment.csv)")
+    p.add_argument("--nco-doc", type=Path, default=REPO_ROOT / "docs" / "nco.md",
+                   help="where --generalization also writes nco's rows against its targets")
     p.add_argument("--sizes", type=Path, help="scripts/bench_sizes.py's CSV (into docs/extending.md)")
     p.add_argument("--extending", type=Path, default=REPO_ROOT / "docs" / "extending.md")
     a = p.parse_args()
@@ -233,6 +270,11 @@ def main() -> None:
     if a.generalization is not None:
         text = replace_block(text, "generalization",
                              "\n".join(generalization_md(a.generalization, df)), a.doc)
+        g = pd.read_csv(a.generalization)
+        if (g["method"] == "nco (greedy)").any():
+            nco_doc = replace_block(a.nco_doc.read_text(encoding="utf-8"), "nco", nco_markdown(g),
+                                    a.nco_doc)
+            write_text_atomic(a.nco_doc, nco_doc)
     if a.augment is not None:
         text = replace_block(text, "augment", augment_markdown(pd.read_csv(a.augment)), a.doc)
     write_text_atomic(a.readme, readme)
