@@ -161,17 +161,13 @@ class HighsMip(Solver):
             for x in points:
                 seq, cyc = _read_route(inst, lay, x)
                 cycles.update(dict.fromkeys(tuple(S) for S in cyc))
-                cand = _repair(inst, lay, x, seq)
-                if cand is not None:
-                    obj = evaluate(inst, cand).total
-                    if obj < best_obj - 1e-12:
-                        best, best_obj = cand, obj
+                cand, obj = _repair(inst, lay, x, seq)
+                if obj < best_obj - 1e-12:
+                    best, best_obj = cand, obj
             profile.append([round(tracker.elapsed(), 3), round(best_obj, 6), round(solver_bound, 6)])
-            if not cycles:
+            if not cycles:  # an interrupt always comes with a subtour, so this round ran to its end
                 proven = status == highspy.HighsModelStatus.kOptimal
-                if status != highspy.HighsModelStatus.kInterrupt:
-                    break
-                continue  # interrupted on an incumbent HiGHS then replaced: search on
+                break
             for S in cycles:
                 cuts += _add_subtour_cuts(h, lay, list(S))
         out_of_time = tracker.remaining() <= 0.0
@@ -211,25 +207,22 @@ def _read_route(inst: Instance, lay, x: np.ndarray) -> tuple[list[int], list[lis
     return [int(lay.beams[i]) for i in path], cycles
 
 
-def _repair(inst: Instance, lay, x: np.ndarray, path: list[int]) -> list[int] | None:
-    """A feasible sequence from a point: its path from home, then the beams of its subtours,
-    ordered by the local search's order moves (relocation, 2-opt, or-opt; several starts), or
-    None where no order of its beams the search finds is allowed."""
+def _repair(inst: Instance, lay, x: np.ndarray, path: list[int]) -> tuple[list[int] | None, float]:
+    """A feasible sequence from a point and its objective: its path from home, then the beams
+    of its subtours, ordered by the local search's order moves (relocation, 2-opt, or-opt;
+    several starts); (None, inf) where no order of its beams the search finds is allowed."""
     chosen = [int(lay.beams[i]) for i in np.flatnonzero(x[lay.oy:lay.oY] > 0.5)]
     if len(chosen) != inst.n_beams:
-        return None
-    rest = [b for b in chosen if b not in set(path)]
-    start = path + rest
-    cands = [start]
-    if inst.return_home:
-        cands.append(start[::-1])
+        return None, math.inf
+    on_path = set(path)
+    start = path + [b for b in chosen if b not in on_path]
     best, best_obj = None, math.inf
-    for s in cands:
+    for s in [start, start[::-1]] if inst.return_home else [start]:
         order = best_order(inst, s, multistart=True)
-        obj = evaluate(inst, order).total
-        if evaluate(inst, order).feasible and obj < best_obj:
-            best, best_obj = order, obj
-    return best
+        br = evaluate(inst, order)
+        if br.feasible and br.total < best_obj:
+            best, best_obj = order, br.total
+    return best, best_obj
 
 
 def _add_subtour_cuts(h, lay, S: list[int]) -> int:
