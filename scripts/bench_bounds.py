@@ -19,6 +19,21 @@ variables against the warm start. Later events are CP-SAT's own, on that reduced
 
 ``--instances patient1`` reruns those instances only and replaces their rows in both CSVs,
 keeping the others' (``ckboo.runner.bench``).
+
+``--methods`` is the other study: every method of certified bound at its work budget
+(:func:`ckboo.bounds.profile.bound_profile`: solver-free, pair LP, its triangle rounds, the SCS
+SDP round by round) on the patients, the first 10 validation instances and the first 5 of each
+held-out family, against the best known objective. One JSON per instance in
+``results/bench/bound_methods/`` (keyed by the instance's content and the bounds' code: an
+interrupted run resumes), then
+
+- ``results/bench/bound_methods.csv``: one row per point (set, instance, method, seconds, work,
+  certified value, best known, proven gap of the best known);
+- ``results/bench/bound_methods_summary.csv``: per set and method, the mean and worst gap at
+  the work budget and the mean seconds it took;
+- ``results/bench/bound_methods.png``: the gap against time, one panel per set group.
+
+    python scripts/bench_bounds.py --methods --workers 2
 """
 
 from __future__ import annotations
@@ -34,6 +49,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from ckboo.core.atomic import write_text_atomic  # noqa: E402
 from ckboo.core.instance import load_instance  # noqa: E402
 from ckboo.core.paths import INSTANCES_DIR  # noqa: E402
 from ckboo.core.stop import Stop  # noqa: E402
@@ -94,6 +110,123 @@ def plot(df: pd.DataFrame, summary: pd.DataFrame, path: Path) -> Path:
     return save_figure(fig, path)
 
 
+METHOD_FAMILY_SIZE = 5
+
+
+def _patients_best_known() -> dict[str, float]:
+    """The patients have no best_known.csv: the best objective of the committed main table."""
+    t = pd.read_csv(RESULTS_DIR / "table1.csv")
+    return t.groupby("instance")["objective"].min().to_dict()
+
+
+def method_instances(validation: int) -> list[tuple[str, Path, float]]:
+    """(set, instance file, best known objective) for the methods study."""
+    out = []
+    pb = _patients_best_known()
+    for p in sorted((INSTANCES_DIR / "patients").glob("*.json")):
+        out.append(("patients", p, float(pb[p.stem])))
+    sets = [("validation", INSTANCES_DIR / "validation", validation)]
+    sets += [(d.name, d, METHOD_FAMILY_SIZE)
+             for d in sorted((INSTANCES_DIR / "generalization").iterdir()) if d.is_dir()]
+    for name, folder, k in sets:
+        best = pd.read_csv(folder / "best_known.csv").set_index("instance")["objective"]
+        for p in sorted(p for p in folder.glob("*.json"))[:k]:
+            out.append((name, p, float(best[p.stem])))
+    return out
+
+
+def _profile_one(path: Path, store: Path) -> list[dict]:
+    """The profile of one instance, read from ``store`` while its key holds, else computed and
+    written there atomically (so a killed run loses at most the instances in flight)."""
+    import hashlib
+    import json
+
+    from ckboo.bounds.profile import bound_profile
+    from ckboo.core.code_version import cached_code_version
+    from ckboo.core.threads import blas_limit
+
+    inst = load_instance(path)
+    key = hashlib.sha256((inst.content_hash + cached_code_version("ckboo.bounds.profile")).encode())
+    f = store / f"{path.stem}.json"
+    try:
+        d = json.loads(f.read_text())
+        if d["key"] == key.hexdigest():
+            return d["rows"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    blas_limit(1)
+    rows = bound_profile(inst)
+    write_text_atomic(f, json.dumps({"key": key.hexdigest(), "rows": rows}))
+    return rows
+
+
+def methods_study(a: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    items = method_instances(a.validation)
+    store = a.out / "bound_methods"
+    store.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with ProcessPoolExecutor(max_workers=a.workers) as pool:
+        futures = [(s, p, best, pool.submit(_profile_one, p, store)) for s, p, best in items]
+        for s, p, best, fut in tqdm(futures, desc="bound methods", unit="instance"):
+            for r in fut.result():
+                gap = (best - r["value"]) / best if math.isfinite(r["value"]) else math.nan
+                rows.append({"set": s, "instance": p.stem, **r, "best_known": best,
+                             "gap": max(0.0, gap) if not math.isnan(gap) else gap})
+    df = pd.DataFrame(rows)
+    write_text_atomic(a.out / "bound_methods.csv", df.to_csv(index=False, float_format="%.6g"))
+    summarize_methods(df, a.out)
+    return 0
+
+
+def summarize_methods(df: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """bound_methods_summary.csv and the figure from the points (``--methods --plot-only``
+    redoes this from bound_methods.csv): per set and method the mean and worst gap at the work
+    budget over the instances where the method builds its model (``built`` of ``instances``),
+    and the mean seconds it took there."""
+    keys = ["set", "instance", "method"]
+    last = df.groupby(keys, sort=False).tail(1)
+    last = last.assign(t_s=df.groupby(keys, sort=False)["t_s"].max().values)
+    built = last["gap"].notna()
+    last = last.assign(t_s=last["t_s"].where(built))
+    sm = (last.groupby(["set", "method"], sort=False)
+          .agg(instances=("instance", "count"), built=("gap", "count"), mean_gap=("gap", "mean"),
+               worst_gap=("gap", "max"), mean_s=("t_s", "mean")).reset_index())
+    write_text_atomic(out / "bound_methods_summary.csv", sm.to_csv(index=False, float_format="%.6g"))
+    plot_methods(df, out / "bound_methods.png")
+    print(sm.to_string(index=False))
+    return sm
+
+
+def plot_methods(df: pd.DataFrame, path: Path) -> Path:
+    """Proven gap of the best known against seconds, one thin line per instance and method,
+    one panel per group of sets (patients, validation, the held-out families)."""
+    groups = [("patients", df["set"] == "patients"), ("validation", df["set"] == "validation"),
+              ("held-out families (5 each)", ~df["set"].isin(["patients", "validation"]))]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), squeeze=False)
+    colors = dict(zip(df["method"].unique(), plt.rcParams["axes.prop_cycle"].by_key()["color"],
+                      strict=False))
+    for ax, (title, mask) in zip(axes.flat, groups, strict=True):
+        sub = df[mask & df["gap"].notna()]
+        for (_, method), ev in sub.groupby(["instance", "method"], sort=False):
+            ax.plot(ev["t_s"].clip(lower=0.01), 100 * ev["gap"].clip(lower=1e-4), marker=".",
+                    lw=0.8, ms=3, color=colors[method], alpha=0.6)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("seconds (log), one core")
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+    axes.flat[0].set_ylabel("proven gap of the best known, %")
+    for m, c in colors.items():
+        axes.flat[0].plot([], [], color=c, label=m)
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--patients-limit", type=float, default=600.0)
@@ -105,7 +238,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot-only", action="store_true", help="redraw bounds.png from the CSVs")
     ap.add_argument("--instances", default=None,
                     help="only these (NAME,...); their rows replace those in the CSVs")
+    ap.add_argument("--methods", action="store_true",
+                    help="every method of bound at its work budget (see the docstring)")
     a = ap.parse_args(argv)
+    if a.methods and a.plot_only:
+        summarize_methods(pd.read_csv(a.out / "bound_methods.csv"), a.out)
+        return 0
+    if a.methods:
+        return methods_study(a)
     if a.plot_only:
         plot(pd.read_csv(a.out / "bounds.csv"), pd.read_csv(a.out / "bounds_summary.csv"),
              a.out / "bounds.png")

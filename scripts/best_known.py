@@ -10,7 +10,7 @@ every CP-SAT row with a sequence in ``results/bench/exact600/table1.csv`` (the 6
 benchmark, ``sweeps/exact600.toml``). Writes ``instances/<set>/best_known.csv`` (instance,
 objective, method, sequence, bound, bound_method) atomically; every objective recomputes from its
 sequence with the shared evaluator, and ``bound`` is the best certified lower bound known: CP-SAT's
-or the one every table reports (:func:`ckboo.bounds.pair_lp.reporting_bound`), as
+or the one every table reports (:func:`ckboo.bounds.reporting.reporting_bound`), as
 ``bound_method`` says.
 
 ``--reuse`` keeps the ILS rows of the existing ``best_known.csv`` that are current (their sequence
@@ -32,7 +32,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.bounds.pair_lp import reporting_bound
+from ckboo.bounds.reporting import reporting_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import Instance
 from ckboo.core.paths import INSTANCES_DIR

@@ -32,12 +32,13 @@ Open paths (``return_home`` false): arcs into home cost 0 (circuit); the lazy mo
 end node joined to home by a fixed edge and to every beam at cost 0.
 
 Before the search (``relaxation``, see RELAXATIONS): certified lower bounds from
-:mod:`ckboo.bounds.solver_free` and :mod:`ckboo.bounds.pair_lp` (the pair LP; under long wall
-limits its Shor SDP). The best is the objective cut. With a warm start of objective U, each bound's Lagrangian
-certificate also fixes variables (``fixing``): a beam, pair or edge whose reduced cost exceeds
-U - bound is in no sequence of objective <= U, so the model leaves it out (or forces it). The
-warm start satisfies every fixing (checked), so the reduced model still holds an optimum, and
-its bound is a bound on the full problem.
+:mod:`ckboo.bounds.solver_free`, :mod:`ckboo.bounds.pair_lp` (the pair LP) and, under long wall
+limits or on request, its Shor SDP (:mod:`ckboo.bounds.scs_sdp`). The best is the objective cut.
+With a warm start of objective U, each bound's Lagrangian certificate also fixes variables
+(``fixing``): a beam, pair or edge whose reduced cost exceeds U - bound is in no sequence of
+objective <= U, so the model leaves it out (or forces it). The warm start satisfies every
+fixing (checked), so the reduced model still holds an optimum, and its bound is a bound on the
+full problem.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ import numpy as np
 from ortools.sat.python import cp_model
 
 from ckboo.bounds.pair_lp import Fixings, fixings, pair_lp_certificate, sdp_certificate
+from ckboo.bounds.scs_sdp import SDP_ITERATIONS, scs_sdp_certificate
 from ckboo.bounds.solver_free import instance_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import Instance
@@ -79,14 +81,18 @@ MAX_EXACT_BEAM_NODES = 300
 FORMULATIONS = ("circuit", "lazy")
 # Lower bounds computed before the search (ckboo/bounds/solver_free.py, ckboo/bounds/pair_lp.py): "qcr" the
 # solver-free ones only; "pair-lp" adds the pair LP (2-3 s on a 100-node instance, one thread);
-# "sdp" adds its Shor SDP too (70-210 s there); "auto" is the pair LP, and the SDP as well
-# under a wall limit of at least SDP_MIN_TIME_LIMIT_S.
-RELAXATIONS = ("auto", "qcr", "pair-lp", "sdp")
+# "sdp-scs" adds its Shor SDP solved by SCS and certified by an LP (ckboo/bounds/scs_sdp.py:
+# SDP_ITERATIONS under a work budget, 40-45 s there); "sdp" the same SDP by Clarabel's interior
+# point (150-390 s there); "auto" is the pair LP, and the SCS SDP as well under a wall limit of
+# at least SDP_MIN_TIME_LIMIT_S.
+RELAXATIONS = ("auto", "qcr", "pair-lp", "sdp", "sdp-scs")
 SDP_MIN_TIME_LIMIT_S = 300.0
 SDP_SHARE = 0.5  # of the time left when the SDP starts: the search keeps the rest
 # Clarabel sets up and factorizes the SDP's KKT system before it first looks at its clock: 7-14 s
 # on a 100-node instance here (2 cores, loaded). With less than this left, the SDP is skipped.
 SDP_MIN_LEFT_S = 60.0
+# SCS under a wall limit: its share of the time decides, this only caps the rounds
+SDP_WALL_ITERATIONS = 10**7
 TRIANGLE_SHARE = 0.3  # of the time left, for triangle rounds under a wall limit
 
 
@@ -457,7 +463,7 @@ class CpSatSolver(Solver):
         if math.isfinite(lower.value):
             extras["instance_bound"] = {"value": lower.value, "method": lower.method}
         certs = []
-        if self.relaxation in ("pair-lp", "sdp", "auto") and not tracker.out_of_time():
+        if self.relaxation in ("pair-lp", "sdp", "sdp-scs", "auto") and not tracker.out_of_time():
             deadline = tracker.deadline
             if self.triangle_rounds and deadline is not None:  # the rounds get a share of the time
                 deadline = time.perf_counter() + TRIANGLE_SHARE * tracker.remaining()
@@ -466,9 +472,16 @@ class CpSatSolver(Solver):
             record(bound.method, bound.value)
             certs.append(cert)
         left = tracker.remaining()
-        if self._wants_sdp(stop) and left >= SDP_MIN_LEFT_S:
+        if self.relaxation == "sdp" and left >= SDP_MIN_LEFT_S:
             bound, cert = sdp_certificate(inst, time_limit_s=None if math.isinf(left)
                                           else SDP_SHARE * left)
+            record(bound.method, bound.value)
+            certs.append(cert)
+        elif self._wants_scs_sdp(stop) and not tracker.out_of_time():
+            wall = stop.kind != "work" and not math.isinf(left)
+            bound, cert, _ = scs_sdp_certificate(
+                inst, iterations=SDP_WALL_ITERATIONS if wall else SDP_ITERATIONS,
+                deadline=time.perf_counter() + SDP_SHARE * left if wall else tracker.deadline)
             record(bound.method, bound.value)
             certs.append(cert)
         extras["relaxations"] = found
@@ -484,8 +497,8 @@ class CpSatSolver(Solver):
                 extras.setdefault("warnings", []).append(
                     "reduced-cost fixing would cut off the warm start: not applied")
 
-    def _wants_sdp(self, stop: Stop) -> bool:
-        if self.relaxation == "sdp":
+    def _wants_scs_sdp(self, stop: Stop) -> bool:
+        if self.relaxation == "sdp-scs":
             return True
         return (self.relaxation == "auto" and stop.kind != "work" and stop.time_limit_s is not None
                 and stop.time_limit_s >= SDP_MIN_TIME_LIMIT_S)

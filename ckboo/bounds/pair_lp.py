@@ -38,8 +38,8 @@ Two tightenings:
 
 The exact solver (``solvers/cpsat.py``) uses them inside its search: the best value as the
 objective cut, and the certificate's reduced costs (:class:`Certificate`) to fix variables
-against its warm start (:func:`fixings`). The tables' bound for every other row is the plain LP
-(:func:`reporting_bound`).
+against its warm start (:func:`fixings`). The tables' bound (:mod:`ckboo.bounds.reporting`) is the
+plain LP or the Shor SDP solved by SCS (:mod:`ckboo.bounds.scs_sdp`), whichever is higher.
 
 Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
 HiGHS (dual simplex, one thread: deterministic) solves it in 2-5 s. The LP grows with the
@@ -49,30 +49,22 @@ solver-free bound), so that the bound stays a function of the instance, not of t
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import sys
 import time
 from dataclasses import dataclass
-from importlib.metadata import version
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from ckboo.bounds.solver_free import Bound, floor_bound, instance_bound, single_beam_bound
-from ckboo.core.atomic import write_text_atomic
-from ckboo.core.cache import user_cache_dir
-from ckboo.core.code_version import cached_code_version
+from ckboo.bounds.solver_free import Bound, floor_bound, single_beam_bound
 from ckboo.core.instance import Instance
 
 MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
 # dual simplex iterations a reported bound may take: 100-node sets need about 5,000, 125 nodes
 # with N = 62 about 19,000, but a degenerate 128-node LP ran for over 15 minutes unfinished
 REPORTING_LP_ITERATIONS = 200_000
-CACHE_DIR = user_cache_dir("bounds")  # a bound is recomputed from the instance on a miss
 
 
 @dataclass(frozen=True)
@@ -511,37 +503,6 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
     return bound, Certificate(value, reduced, pair_layout(inst))
 
 
-def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
-    """The best certified bound a table reports for an instance without running an exact
-    solver: the pair LP or the solver-free bounds of :mod:`ckboo.bounds.solver_free`, whichever is higher.
-
-    A few seconds per 100-node instance, so the value is cached on disk, keyed by the instance's
-    content, this code and HiGHS's version (``cache_dir=None``: no cache). The LP gets
-    ``REPORTING_LP_ITERATIONS`` dual simplex iterations, a work budget, so that one degenerate
-    LP cannot hold up a table; stopped there it still reports a certified value."""
-    path = None
-    if cache_dir is not None:
-        path = Path(cache_dir) / f"{_cache_key(inst)}.json"
-        try:
-            d = json.loads(path.read_text())
-            return Bound(float(d["value"]), str(d["method"]), dict(d.get("detail", {})))
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # absent or unreadable: recompute (the write below is atomic)
-    a, b = instance_bound(inst), pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS)
-    best = b if b.value > a.value else a
-    if path is not None:
-        write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,
-                                            "detail": best.detail}))
-    return best
-
-
-def _cache_key(inst: Instance) -> str:
-    h = hashlib.sha256(inst.content_hash.encode())
-    h.update(cached_code_version(__name__).encode())  # the bounds' code, wherever it lives
-    h.update(version("highspy").encode())
-    return h.hexdigest()
-
-
 def _svec_index(d: int) -> np.ndarray:
     """Position of entry (i, j), i <= j, of a d x d matrix in Clarabel's PSD-triangle vector
     (upper triangle, column by column)."""
@@ -552,6 +513,23 @@ def _svec_index(d: int) -> np.ndarray:
             idx[i, j] = idx[j, i] = k
             k += 1
     return idx
+
+
+def shor_rows(n: int, nv: int, idx: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(G, b) with b - G v the PSD-cone vector of P(v) = [1 y'; y Y] over the pair LP's v (y
+    first, then the pairs): the constant at (0, 0), y on the border and the diagonal, Y_ij off
+    it, off-diagonals times sqrt 2. ``idx``: each entry's position in the solver's vector (its
+    own triangle and order; symmetric)."""
+    iu, ju = np.triu_indices(n, 1)
+    r2 = math.sqrt(2.0)
+    k = np.arange(n)
+    rows = np.r_[idx[0, k + 1], idx[k + 1, k + 1], idx[iu + 1, ju + 1]]
+    cols = np.r_[k, k, n + np.arange(iu.size)]
+    vals = np.r_[np.full(n, -r2), np.full(n, -1.0), np.full(iu.size, -r2)]
+    size = (n + 1) * (n + 2) // 2
+    b = np.zeros(size)
+    b[idx[0, 0]] = 1.0
+    return sp.csr_matrix((vals, (rows, cols)), shape=(size, nv)), b
 
 
 def _project_psd_svec(z: np.ndarray, d: int, idx: np.ndarray) -> np.ndarray:
@@ -594,18 +572,7 @@ def sdp_certificate(inst: Instance, max_iter: int = 200, time_limit_s: float | N
     eq = lo == hi
     d = n + 1
     idx = _svec_index(d)
-    iu, ju = np.triu_indices(n, 1)
-    # s = b - G v must be the svec of [1 y'; y Y]: the constant at (0, 0), y on the border and
-    # the diagonal, Y_ij (variable n + pair) off the diagonal, off-diagonals times sqrt 2
-    r2 = math.sqrt(2.0)
-    beams = np.arange(n)
-    prow = np.r_[idx[0, beams + 1], idx[beams + 1, beams + 1], idx[iu + 1, ju + 1]]
-    pcol = np.r_[beams, beams, n + np.arange(iu.size)]
-    pval = np.r_[np.full(n, -r2), np.full(n, -1.0), np.full(iu.size, -r2)]
-    npsd = d * (d + 1) // 2
-    G_psd = sp.csr_matrix((pval, (prow, pcol)), shape=(npsd, nv))
-    b_psd = np.zeros(npsd)
-    b_psd[idx[0, 0]] = 1.0
+    G_psd, b_psd = shor_rows(n, nv, idx)
     eye = sp.identity(nv, format="csr")
     G = sp.vstack([A[eq], A[~eq], eye, -eye, G_psd]).tocsc()
     b = np.r_[hi[eq], hi[~eq], np.ones(nv), np.zeros(nv), b_psd]

@@ -14,7 +14,7 @@ from typing import Any
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.bounds.pair_lp import reporting_bound
+from ckboo.bounds.reporting import reporting_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import Instance
 from ckboo.report.treatment_time import DEFAULT_TIME_MODEL, TreatmentTimeModel
@@ -65,8 +65,8 @@ def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
 
 def _proven_gaps(rows: list[dict[str, Any]], instances: Mapping[str, Instance]) -> None:
     """Every row with an objective gets the best certified bound known for its instance and its gap
-    to it: the instance's own bound (:func:`ckboo.bounds.pair_lp.reporting_bound`: the pair LP or
-    the solver-free bounds, whichever is higher) or a bound an exact solver proved in this run
+    to it: the instance's own bound (:func:`ckboo.bounds.reporting.reporting_bound`: the best of
+    the solver-free bounds, the pair LP and its Shor SDP) or a bound an exact solver proved in this run
     (its row's ``extras``), whichever is higher; ``bound_source``
     says which, so that the number can be recomputed from the instance file or that row."""
     best: dict[str, tuple[float, str]] = {}

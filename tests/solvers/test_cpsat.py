@@ -1,6 +1,7 @@
 """CP-SAT against independent exhaustive enumeration and a Held-Karp TSP."""
 
 import itertools
+import math
 import time
 
 import numpy as np
@@ -188,8 +189,23 @@ def test_relaxation_choice_and_the_sdp_under_a_long_wall_limit():
     sdp = make_solver("cpsat", relaxation="sdp").solve(inst, Stop(deterministic_time=0.5), 0)
     assert {"pair-lp", "pair-sdp"} <= set(sdp.extras["relaxations"])
     assert sdp.extras["relaxations"]["pair-sdp"] <= sdp.objective + 1e-9
+    scs = make_solver("cpsat", relaxation="sdp-scs").solve(inst, Stop(deterministic_time=0.5), 0)
+    found = scs.extras["relaxations"]
+    assert found["pair-sdp-scs"] >= found["pair-lp"] - 1e-6
+    assert found["pair-sdp-scs"] <= scs.objective + 1e-9 and "fixed" in scs.extras
     with pytest.raises(ValueError, match="relaxation"):
         make_solver("cpsat", relaxation="gurobi")
+
+
+def test_the_scs_sdp_keeps_to_a_short_wall_limit():
+    """SCS runs on its own clock: on a 100-node instance (40 s of SDP at the work budget) a
+    10 s limit holds, with a certified SDP bound from the rounds that fit."""
+    inst = random_instance(10)
+    t0 = time.perf_counter()
+    s = make_solver("cpsat", relaxation="sdp-scs").solve(inst, Stop(time_limit_s=10.0), 0)
+    wall = time.perf_counter() - t0
+    assert wall <= 1.1 * 10.0 + 0.5, f"{wall:.2f} s for a 10 s limit"
+    assert s.objective >= s.extras["relaxations"].get("pair-sdp-scs", -math.inf)
 
 
 def test_the_sdp_is_skipped_when_too_little_time_is_left():

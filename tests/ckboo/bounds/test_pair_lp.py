@@ -19,7 +19,6 @@ from ckboo.bounds.pair_lp import (
     fixings,
     pair_lp_bound,
     pair_lp_certificate,
-    reporting_bound,
     sdp_bound,
     sdp_certificate,
 )
@@ -122,20 +121,6 @@ def test_an_iteration_limit_gives_a_weaker_certified_bound_and_says_so(seed, nb,
     assert pair_lp_bound(inst, iteration_limit=10**6) == full  # a limit not reached changes nothing
 
 
-def test_reporting_bound_is_cached_by_content_and_recovers_from_a_bad_file(tmp_path):
-    inst = _small(3, 9, 4, 0.002, False, 6)
-    first = reporting_bound(inst, cache_dir=tmp_path)
-    files = list(tmp_path.glob("*.json"))
-    assert len(files) == 1
-    assert reporting_bound(inst, cache_dir=tmp_path) == first
-    assert first.value == max(pair_lp_bound(inst).value, instance_bound(inst).value)
-    files[0].write_text("{not json")
-    assert reporting_bound(inst, cache_dir=tmp_path) == first  # recomputed, file rewritten
-    other = inst.with_changes(spread_K=0.01)
-    reporting_bound(other, cache_dir=tmp_path)
-    assert len(list(tmp_path.glob("*.json"))) == 2  # another instance, another key
-
-
 def test_too_many_beams_is_skipped_not_slow():
     from ckboo.bounds.pair_lp import MAX_BEAMS
     from ckboo.data.generator import GeneratorConfig, random_instance
@@ -143,7 +128,6 @@ def test_too_many_beams_is_skipped_not_slow():
     inst = random_instance(0, GeneratorConfig(n_beam_nodes=MAX_BEAMS + 1, n_beams=10))
     b = pair_lp_bound(inst)
     assert b.value == -math.inf and "skipped" in b.detail
-    assert reporting_bound(inst, cache_dir=None).value == instance_bound(inst).value
 
 
 @pytest.mark.parametrize("seed,nb,N,K,rh,nf", CASES[1::6])

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ckboo.bounds.pair_lp import reporting_bound
+from ckboo.bounds.reporting import reporting_bound
 from ckboo.bounds.solver_free import combinatorial_bound, instance_bound, qcr_bound
 from ckboo.core.instance import Instance, load_instance
 from ckboo.core.objective import evaluate
@@ -122,12 +122,16 @@ def test_every_row_carries_a_bound_that_recomputes_from_its_source(tmp_path, cap
             assert pd.isna(r.bound) and pd.isna(r.gap)
             continue
         inst = load_instance(r.instance_file)
-        if r.bound_source in ("qcr", "combinatorial", "enumeration", "pair-lp"):
+        if r.bound_source in ("qcr", "combinatorial", "enumeration", "pair-lp", "pair-sdp-scs"):
             assert r.bound == reporting_bound(inst).value
         else:  # a solver's own proven bound, from its row in this run
             own = df[(df.instance == r.instance) & (df.method == r.bound_source)].iloc[0]
             assert r.bound == json.loads(own.extras)["bound"]
         assert r.bound <= r.objective and r.gap == max(0.0, (r.objective - r.bound) / r.objective)
-    # the exact solver proves these small instances optimal: its bound beats the QCR one
+    # the exact solver proves these small instances optimal, and the SDP with subtour cuts is
+    # tight on them too: whichever is higher is the bound, and the optimal rows' gap is ~0
     assert set(df[df.method == "cpsat"]["status"]) == {"optimal"}
-    assert set(df[df.method != "clinical"]["bound_source"]) == {"cpsat"}
+    assert set(df[df.method != "clinical"]["bound_source"]) <= {"cpsat", "pair-sdp-scs"}
+    exact = df[df.method == "cpsat"]
+    # (CP-SAT's bound is on coefficients floored at 1e-6 units, the others are floored to 1e-6)
+    assert (exact["gap"] <= 1e-5).all()
