@@ -16,7 +16,6 @@ from ckboo.bounds.scs_sdp import SDP_ITERATIONS, scs_sdp_bound
 from ckboo.bounds.solver_free import instance_bound
 from ckboo.core.instance import Instance
 
-METHODS = ("solver-free", "pair-lp", "pair-lp+triangles", "pair-sdp-scs")
 TRIANGLE_ROUNDS = 10  # of 1,500 cuts each: the profile flattens after 5-8 on the patients
 
 

@@ -16,7 +16,7 @@ from importlib.metadata import version
 from pathlib import Path
 
 from ckboo.bounds.pair_lp import REPORTING_LP_ITERATIONS, pair_lp_bound
-from ckboo.bounds.scs_sdp import MAX_SDP_BEAMS, scs_sdp_bound
+from ckboo.bounds.scs_sdp import scs_sdp_bound
 from ckboo.bounds.solver_free import Bound, instance_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.cache import user_cache_dir
@@ -29,7 +29,8 @@ CACHE_DIR = user_cache_dir("bounds")  # a bound is recomputed from the instance 
 def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound:
     """The best certified bound a table reports for an instance without running an exact
     solver: the solver-free bounds of :mod:`ckboo.bounds.solver_free`, the pair LP, or its Shor
-    SDP (:mod:`ckboo.bounds.scs_sdp`, up to ``MAX_SDP_BEAMS`` beams), whichever is highest.
+    SDP (:mod:`ckboo.bounds.scs_sdp`), whichever is highest (the LP and the SDP are built up to
+    ``MAX_BEAMS`` beams and answer -inf above it).
 
     Each has a work budget, so the value is a function of the instance: the LP
     ``REPORTING_LP_ITERATIONS`` dual simplex iterations (stopped there it still certifies a
@@ -42,9 +43,8 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
             return Bound(float(d["value"]), str(d["method"]), dict(d.get("detail", {})))
         except (OSError, ValueError, KeyError, TypeError):
             pass  # absent or unreadable: recompute (the write below is atomic)
-    found = [instance_bound(inst), pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS)]
-    if len(inst.beam_nodes) <= MAX_SDP_BEAMS and not inst.infeasibility and inst.n_beams > 1:
-        found.append(scs_sdp_bound(inst))
+    found = [instance_bound(inst), pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS),
+             scs_sdp_bound(inst)]
     best = max(found, key=lambda b: b.value)  # the first of equals: the cheapest method
     if path is not None:
         write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,

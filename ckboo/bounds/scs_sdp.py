@@ -43,7 +43,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from ckboo.bounds.pair_lp import (
-    MAX_BEAMS,
     Certificate,
     _dual_parts,
     _highs,
@@ -60,7 +59,6 @@ from ckboo.core.threads import blas_threads
 SDP_ITERATIONS = 10_000  # SCS iterations: the default budget (patient1 46 s here, see above)
 SDP_ROUND = 2_000  # SCS iterations between certifications (each a warm-started LP solve)
 CERTIFY_LP_ITERATIONS = 100_000  # dual simplex iterations per certification (2,000-8,000 typical)
-MAX_SDP_BEAMS = MAX_BEAMS
 SUBTOUR_ROUNDS = 5  # separations after each SCS round (each a warm LP re-solve)
 SUBTOUR_CUTS = 100  # cuts per separation at most
 
@@ -153,7 +151,7 @@ def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix
 def scs_sdp_bound(inst: Instance, iterations: int = SDP_ITERATIONS, round_iterations: int = SDP_ROUND,
                   deadline: float | None = None) -> Bound:
     """The certified Shor SDP bound after ``iterations`` SCS iterations (a work budget; see the
-    module docstring). ``Bound(-inf)`` above ``MAX_SDP_BEAMS`` beams."""
+    module docstring). ``Bound(-inf)`` above ``pair_lp.MAX_BEAMS`` beams."""
     return scs_sdp_certificate(inst, iterations, round_iterations, deadline)[0]
 
 
@@ -250,4 +248,4 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
     bound = Bound(floor_bound(value, magnitude), "pair-sdp-scs",
                   {"scs_iterations": done, "subtour_cuts": int(mult.cuts.shape[0]),
                    "profile": profile})
-    return bound, Certificate(bound.value, red, pair_layout(inst)), mult
+    return bound, Certificate(bound.value, red, lay), mult

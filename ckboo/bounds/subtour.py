@@ -73,9 +73,8 @@ def subtour_cuts(lay: PairLayout, v: np.ndarray, limit: int = 100) -> sp.csr_mat
     if not rows:
         return sp.csr_matrix((0, lay.nv))
     r = np.concatenate([np.full(cols.size, i) for i, (cols, _) in enumerate(rows)])
-    out = sp.csr_matrix((np.concatenate([vals for _, vals in rows]),
-                         (r, np.concatenate([cols for cols, _ in rows]))), shape=(len(rows), lay.nv))
-    return out
+    return sp.csr_matrix((np.concatenate([vals for _, vals in rows]),
+                          (r, np.concatenate([cols for cols, _ in rows]))), shape=(len(rows), lay.nv))
 
 
 def check_subtour_rows(lay: PairLayout, rows: sp.csr_matrix) -> None:
