@@ -23,7 +23,9 @@ keeping the others' (``ckboo.runner.bench``).
 ``--methods`` is the other study: every method of certified bound at its work budget
 (:func:`ckboo.bounds.profile.bound_profile`: solver-free, pair LP, its triangle rounds, the SCS
 SDP round by round) on the patients, the first 10 validation instances and the first 5 of each
-held-out family, against the best known objective. One JSON per instance in
+held-out family, against the best known objective; above 160 beams (M-300, M-2000) also the
+pair LP and the SDP over the sparse layout. ``--sets M-300,M-2000`` reruns those sets only and
+replaces their rows in bound_methods.csv. One JSON per instance in
 ``results/bench/bound_methods/`` (keyed by the instance's content and the bounds' code: an
 interrupted run resumes), then
 
@@ -166,6 +168,12 @@ def methods_study(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     items = method_instances(a.validation)
+    try:
+        only = chosen_groups(a.sets, list(dict.fromkeys(s for s, _, _ in items)), "--sets")
+    except ValueError as exc:
+        raise SystemExit(f"bench_bounds.py: {exc}") from None
+    if only is not None:
+        items = [it for it in items if it[0] in only]
     store = a.out / "bound_methods"
     store.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -176,8 +184,8 @@ def methods_study(a: argparse.Namespace) -> int:
                 gap = (best - r["value"]) / best if math.isfinite(r["value"]) else math.nan
                 rows.append({"set": s, "instance": p.stem, **r, "best_known": best,
                              "gap": max(0.0, gap) if not math.isnan(gap) else gap})
-    df = pd.DataFrame(rows)
-    write_text_atomic(a.out / "bound_methods.csv", df.to_csv(index=False, float_format="%.6g"))
+    df = merge_groups(a.out / "bound_methods.csv", pd.DataFrame(rows), "set", "%.6g",
+                      keep_others=only is not None)
     summarize_methods(df, a.out)
     return 0
 
@@ -240,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="only these (NAME,...); their rows replace those in the CSVs")
     ap.add_argument("--methods", action="store_true",
                     help="every method of bound at its work budget (see the docstring)")
+    ap.add_argument("--sets", default=None,
+                    help="--methods: only these sets (patients, validation, family names; "
+                    "comma-separated); their rows replace those in bound_methods.csv")
     a = ap.parse_args(argv)
     if a.methods and a.plot_only:
         summarize_methods(pd.read_csv(a.out / "bound_methods.csv"), a.out)

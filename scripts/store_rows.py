@@ -19,11 +19,11 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from ckboo.bounds.reporting import reporting_bound
 from ckboo.core.atomic import write_text_atomic
 from ckboo.core.instance import load_instance
 from ckboo.core.objective import evaluate
 from ckboo.core.paths import INSTANCES_DIR
+from ckboo.report.tables import proven_gaps
 
 EXTRAS = ("solver_bound", "solver_bound_source", "rounds", "subtour_cuts", "stopped_by")
 
@@ -37,23 +37,22 @@ def _shown(path: Path) -> str:
 
 
 def store_rows(store: Path) -> pd.DataFrame:
-    rows = []
+    rows, instances = [], {}
     for f in tqdm(sorted(Path(store).glob("*.json")), desc="jobs", unit="job"):
         d = json.loads(f.read_text())
         path = Path(d["instance_file"])
         if not path.exists():  # a store written in another checkout: the same set, found here
             path = INSTANCES_DIR / path.parent.name / path.name
-        inst = load_instance(path)
+        inst = instances.setdefault(d["instance"], load_instance(path))
         seq = d.get("sequence")
-        obj = evaluate(inst, seq).total if seq else math.nan
-        b = reporting_bound(inst)
-        gap = max(0.0, (obj - b.value) / obj) if seq and math.isfinite(b.value) else math.nan
         extras = d.get("extras", {})
         rows.append({"instance": d["instance"], "method": d["method"], "status": d["status"],
-                     "objective": obj, "bound": b.value, "bound_source": b.method, "gap": gap,
+                     "objective": evaluate(inst, seq).total if seq else math.nan,
+                     "bound": math.nan, "bound_source": "", "gap": math.nan,
                      **{k: extras.get(k) for k in EXTRAS}, "wall_time_s": d.get("wall_time_s"),
                      "sequence": " ".join(map(str, seq or [])),
                      "instance_file": _shown(path)})
+    proven_gaps(rows, instances)  # the tables' rule: certified bounds only (no "bound" in extras)
     return pd.DataFrame(rows).sort_values(["instance", "method"]).reset_index(drop=True)
 
 

@@ -43,8 +43,11 @@ plain LP or the Shor SDP solved by SCS (:mod:`ckboo.bounds.scs_sdp`), whichever 
 
 Size: a 100-node instance has 4,950 pairs, so about 10,000 variables and 20,000 inequalities;
 HiGHS (dual simplex, one thread: deterministic) solves it in 2-5 s. The LP grows with the
-square of the node count: beyond ``MAX_BEAMS`` beams it is not built (the row keeps the
-solver-free bound), so that the bound stays a function of the instance, not of the machine.
+square of the node count: beyond ``MAX_BEAMS`` beams the dense LP is not built, so that the
+bound stays a function of the instance, not of the machine. Above it the sparse layout
+(:func:`sparse_pair_layout`) keeps the pairs among each beam's neighbours and counts the far
+ones per beam (:func:`_model`): at 80 neighbours M-300's LP has 13,400 pairs instead of
+44,850 and solves in 0.5 s (the dense one 63 s), M-2000's (233,000 pairs) in 10 s.
 """
 
 from __future__ import annotations
@@ -62,6 +65,10 @@ from ckboo.bounds.solver_free import Bound, floor_bound, single_beam_bound
 from ckboo.core.instance import Instance
 
 MAX_BEAMS = 160  # 12,720 pairs: ~26,000 variables; above it the LP is not built (seconds -> minutes)
+MAX_SPARSE_BEAMS = 2500  # the sparse LP's limit (M-2000: 233,000 pairs at 80 neighbours, 10 s)
+# neighbours per beam of the sparse layout the tables use above MAX_BEAMS: of 20, 40 and 80, the
+# tightest on 300-node validation draws (scripts/tune_sparse_layout.py; 80 costs 14 % more than 40)
+SPARSE_NEIGHBOURS = 80
 # dual simplex iterations a reported bound may take: 100-node sets need about 5,000, 125 nodes
 # with N = 62 about 19,000, but a degenerate 128-node LP ran for over 15 minutes unfinished
 REPORTING_LP_ITERATIONS = 200_000
@@ -69,8 +76,10 @@ REPORTING_LP_ITERATIONS = 200_000
 
 @dataclass(frozen=True)
 class PairLayout:
-    """Where each kind of variable sits in v = [y, Y, X, h, e], and which beams it joins
-    (indices into ``beams``, the instance's beam node ids)."""
+    """Where each kind of variable sits in v = [y, Y, X, h, e, F, G], and which beams it joins
+    (indices into ``beams``, the instance's beam node ids). The pairs are all pairs of beams,
+    or, in a sparse layout (:func:`sparse_pair_layout`), a neighbourhood graph's: there the far
+    pairs and far edges are counted per beam by F and G (:func:`_model`); dense layouts have no F, G."""
 
     beams: np.ndarray
     iu: np.ndarray  # pair p = (iu[p], ju[p]) of Y
@@ -86,12 +95,46 @@ class PairLayout:
     oh: int
     oe: int
     nv: int
+    oF: int = -1  # sparse only: F_i, G_i at oF + i, oG + i
+    oG: int = -1
+
+    @property
+    def sparse(self) -> bool:
+        return self.oF >= 0
 
 
 def pair_layout(inst: Instance) -> PairLayout:
+    """The dense layout: every pair of beams."""
+    n = len(inst.beam_nodes)
+    iu, ju = np.triu_indices(n, 1)
+    return _layout(inst, iu, ju, sparse=False)
+
+
+def neighbour_pairs(inst: Instance, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
+    """(iu, ju), iu < ju: each beam joined to its ``neighbours`` highest-spread partners and its
+    ``neighbours`` nearest by travel, the union made symmetric; in (iu, ju) order."""
     B = inst.beam_nodes
     n = len(B)
-    iu, ju = np.triu_indices(n, 1)
+    k = min(int(neighbours), n - 1)
+    near = np.zeros((n, n), dtype=bool)
+    rows = np.arange(n)[:, None]
+    for score in (-inst.spread[np.ix_(B, B)], inst.dist[np.ix_(B, B)]):
+        score = np.array(score, dtype=float)
+        score[np.diag_indices(n)] = np.inf
+        near[rows, np.argsort(score, axis=1, kind="stable")[:, :k]] = True
+    near |= near.T
+    iu, ju = np.nonzero(np.triu(near, 1))
+    return iu, ju
+
+
+def sparse_pair_layout(inst: Instance, neighbours: int) -> PairLayout:
+    """The layout over :func:`neighbour_pairs`, with the far pairs' and far edges' counts F, G."""
+    return _layout(inst, *neighbour_pairs(inst, neighbours), sparse=True)
+
+
+def _layout(inst: Instance, iu: np.ndarray, ju: np.ndarray, sparse: bool) -> PairLayout:
+    B = inst.beam_nodes
+    n = len(B)
     npair = iu.size
     # X is undirected: an edge may be used in either allowed direction, at the cheaper one's cost
     ok = inst.allowed | inst.allowed.T
@@ -103,14 +146,31 @@ def pair_layout(inst: Instance) -> PairLayout:
     closed = bool(inst.return_home)
     ne = 0 if closed else n
     oy, oY, oX, oh, oe = 0, n, n + npair, n + npair + nx, n + npair + nx + nh
+    end = oe + ne
+    if not sparse:
+        return PairLayout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
+                          oy, oY, oX, oh, oe, end)
     return PairLayout(np.asarray(B), iu, ju, xi, xj, np.flatnonzero(allowed), hb, closed,
-                   oy, oY, oX, oh, oe, oe + ne)
+                      oy, oY, oX, oh, oe, end + 2 * n, end, end + n)
 
 
-def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
-    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e] (see :class:`PairLayout`), every
-    variable in [0, 1]."""
-    lay = pair_layout(inst)
+def _model(inst: Instance, lay: PairLayout | None = None
+           ) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.csr_matrix, np.ndarray]:
+    """(c, A_ub, b_ub, A_eq, b_eq) over v = [y, Y, X, h, e (, F, G)] (see :class:`PairLayout`),
+    every variable in [0, 1]; the dense layout by default.
+
+    A sparse layout keeps Y and X on its pairs only and counts the rest per beam: F_i, the
+    share of i's N - 1 partners that are far (not paired with i in the layout), and G_i, half
+    the number of i's route edges to far beams. Charged at a_i = half of i's least far spread
+    and b_i = half its shortest far leg, they bound the far terms from below, since every far
+    pair ij costs s_ij >= a_i + a_j and every far edge d_ij >= b_i + b_j:
+
+        sum_{far ij chosen} s_ij >= sum_i (N - 1) a_i F_i,   sum_{far edges} d_ij >= sum_i 2 b_i G_i.
+
+    Rows: sum_{paired j} Y_ij + (N - 1) F_i = (N - 1) y_i; the degree row gains 2 G_i;
+    F_i, G_i <= their most (:func:`far_caps`) times y_i and 2 G_i <= (N - 1) F_i (a far
+    edge joins a far pair)."""
+    lay = pair_layout(inst) if lay is None else lay
     B, home, N = inst.beam_nodes, inst.home, inst.n_beams
     n = len(B)
     iu, ju, xi, xj, hb = lay.iu, lay.ju, lay.xi, lay.xj, lay.hb
@@ -125,6 +185,10 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
     c[oY:oX] = inst.spread[np.ix_(B, B)][iu, ju]
     c[oX:oh] = dist[np.ix_(B, B)][xi, xj]
     c[oh:oe] = dist[home, B[hb]]
+    if lay.sparse:
+        a, b = far_costs(inst, lay)
+        c[lay.oF:lay.oG] = (N - 1.0) * a
+        c[lay.oG:lay.oG + n] = 2.0 * b
 
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
@@ -165,6 +229,16 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
         add(r + k, oy + k, -1.0)  # e_i - y_i <= 0
         r += n
         b_ub += [np.zeros(n)]
+    if lay.sparse:
+        k = np.arange(n)
+        for o, cap in zip((lay.oF, lay.oG), far_caps(inst, lay), strict=True):
+            add(r + k, o + k, 1.0)
+            add(r + k, oy + k, -cap)  # F_i - cap_i y_i <= 0, G_i - cap_i y_i <= 0
+            r += n
+        add(r + k, lay.oG + k, 2.0)
+        add(r + k, lay.oF + k, -(N - 1.0))  # 2 G_i - (N - 1) F_i <= 0
+        r += n
+        b_ub += [np.zeros(3 * n)]
     A_ub = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                          shape=(r, nv))
     b_ub_v = np.concatenate(b_ub)
@@ -176,6 +250,8 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
     add(r + iu, oY + p, 1.0)
     add(r + ju, oY + p, 1.0)
     add(r + np.arange(n), oy + np.arange(n), -(N - 1.0))  # sum_j Y_ij - (N - 1) y_i = 0
+    if lay.sparse:
+        add(r + np.arange(n), lay.oF + np.arange(n), N - 1.0)  # (+ (N - 1) F_i)
     r += n
     add(r + xi, oX + q, 1.0)
     add(r + xj, oX + q, 1.0)
@@ -183,6 +259,8 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
     add(r + np.arange(n), oy + np.arange(n), -2.0)  # degree: sum X + h - 2 y (+ e) = 0
     if not closed:
         add(r + np.arange(n), oe + np.arange(n), 1.0)
+    if lay.sparse:
+        add(r + np.arange(n), lay.oG + np.arange(n), 2.0)  # (+ 2 G_i)
     r += n
     add(np.full(nh, r), oh + np.arange(nh), 1.0)  # home's degree
     r += 1
@@ -194,6 +272,43 @@ def _model(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, sp.cs
     A_eq = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                          shape=(r, nv))
     return c, A_ub, b_ub_v, A_eq, np.asarray(b_eq)
+
+
+def far_caps(inst: Instance, lay: PairLayout) -> tuple[np.ndarray, np.ndarray]:
+    """The most F_i and G_i can be on a 0/1 point of a sparse layout: i's far partners over
+    N - 1, and half its allowed far legs, each at most 1."""
+    B = inst.beam_nodes
+    n = len(B)
+    paired = np.bincount(lay.iu, minlength=n) + np.bincount(lay.ju, minlength=n)
+    ok = (inst.allowed | inst.allowed.T)[np.ix_(B, B)]
+    ok[lay.iu, lay.ju] = ok[lay.ju, lay.iu] = False
+    far_partners = n - 1 - paired
+    return (np.minimum(1.0, far_partners / max(1.0, inst.n_beams - 1.0)),
+            np.minimum(1.0, ok.sum(axis=1) / 2.0))
+
+
+def far_costs(inst: Instance, lay: PairLayout, pair_shift: np.ndarray | None = None,
+              base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b) of a sparse layout (:func:`_model`): a_i + a_j <= r_ij for every far pair, where
+    r_ij = s_ij - pair_shift_ij (``pair_shift``: an n x n symmetric matrix taken off every
+    pair's spread, as an SDP multiplier does; zero by default), split at ``base`` (any vector,
+    say the multipliers of the far pairs' rows; zero by default) as
+    a_i = base_i + min over i's far partners j of (r_ij - base_i - base_j) / 2; b_i half of
+    i's shortest allowed far leg. Either is 0 where i has no far partner (F_i, G_i are then 0)."""
+    B = inst.beam_nodes
+    n = len(B)
+    far = ~np.eye(n, dtype=bool)
+    far[lay.iu, lay.ju] = far[lay.ju, lay.iu] = False
+    r = np.array(inst.spread[np.ix_(B, B)], dtype=float)
+    if pair_shift is not None:
+        r = r - pair_shift
+    u = np.zeros(n) if base is None else np.asarray(base, dtype=float)
+    ok = (inst.allowed | inst.allowed.T)[np.ix_(B, B)]
+    d = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
+                   np.where(inst.allowed.T, inst.dist.T, np.inf))[np.ix_(B, B)]
+    a = u + 0.5 * np.where(far, r - u[:, None] - u[None, :], np.inf).min(axis=1)
+    b = 0.5 * np.where(far & ok, d, np.inf).min(axis=1)
+    return np.where(np.isfinite(a), a, 0.0), np.where(np.isfinite(b), b, 0.0)
 
 
 def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
@@ -220,9 +335,10 @@ def _dual_parts(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray,
     return value, magnitude, red
 
 
-def _rows(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
-    """The model as (c, A, lo, hi): lo <= A v <= hi."""
-    c, A_ub, b_ub, A_eq, b_eq = _model(inst)
+def _rows(inst: Instance, lay: PairLayout | None = None
+          ) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
+    """The model as (c, A, lo, hi): lo <= A v <= hi (the dense layout by default)."""
+    c, A_ub, b_ub, A_eq, b_eq = _model(inst, lay)
     A = sp.vstack([A_ub, A_eq]).tocsr()
     return c, A, np.r_[np.full(b_ub.size, -np.inf), b_eq], np.r_[b_ub, b_eq]
 
@@ -235,8 +351,9 @@ def pair_program(inst: Instance) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray,
 
 
 def sequence_point(inst: Instance, lay: PairLayout, sequence: list[int] | tuple[int, ...]) -> np.ndarray:
-    """The 0/1 point v of a sequence (its beams, their pairs, its undirected edges, its end):
-    feasible for every row of the model, of cost c'v <= its objective (each edge is charged at
+    """The 0/1 point v of a sequence (its beams, their pairs, its undirected edges, its end; in
+    a sparse layout also its far counts F, G, which are fractions): feasible for every row of
+    the model, of cost c'v <= its objective (each edge is charged at
     its cheaper allowed direction; equal where legs are symmetric). N >= 2: a closed path of one
     beam uses its home edge twice, which no 0/1 point holds (the model enumerates N = 1)."""
     if len(sequence) < 2:
@@ -251,7 +368,15 @@ def sequence_point(inst: Instance, lay: PairLayout, sequence: list[int] | tuple[
     v[lay.oY:lay.oX] = (chosen[lay.iu] & chosen[lay.ju]).astype(float)
     edge_of = {(int(i), int(j)): q for q, (i, j) in enumerate(zip(lay.xi, lay.xj, strict=True))}
     for a, b in zip(idx[:-1], idx[1:], strict=True):
-        v[lay.oX + edge_of[(min(a, b), max(a, b))]] = 1.0
+        q = edge_of.get((min(a, b), max(a, b)))
+        if q is not None:
+            v[lay.oX + q] = 1.0
+        else:  # a far edge (sparse layouts): half a count at either end
+            v[lay.oG + np.array([a, b])] += 0.5
+    if lay.sparse:  # F_i: the share of i's partners that are far
+        paired = np.bincount(lay.iu[v[lay.oY:lay.oX] > 0], minlength=n)
+        paired += np.bincount(lay.ju[v[lay.oY:lay.oX] > 0], minlength=n)
+        v[lay.oF + idx] = (len(idx) - 1 - paired[idx]) / (inst.n_beams - 1.0)
     home_of = {int(b): k for k, b in enumerate(lay.hb)}
     ends = [idx[0], idx[-1]] if lay.closed else [idx[0]]
     for b in ends:
@@ -335,16 +460,18 @@ def _triangle_cuts(inst: Instance, v: np.ndarray, limit: int) -> sp.csr_matrix:
                          shape=(m, v.size))
 
 
-def _without_a_model(inst: Instance, method: str) -> Bound | None:
+def _without_a_model(inst: Instance, method: str, max_beams: int | None = None) -> Bound | None:
     """The answer where no model is built: an infeasible instance, N = 1 (enumerated), or more
-    than ``MAX_BEAMS`` beams (skipped, ``Bound(-inf)``); None where the model is to be solved."""
+    than ``max_beams`` (default ``MAX_BEAMS``) beams (skipped, ``Bound(-inf)``); None where the
+    model is to be solved."""
     if inst.infeasibility:
         return Bound(math.inf, "infeasible", {"reason": inst.infeasibility})
     if inst.n_beams == 1:
         return single_beam_bound(inst)
     n = len(inst.beam_nodes)
-    if n > MAX_BEAMS:
-        return Bound(-math.inf, method, {"skipped": f"{n} beams > {MAX_BEAMS}"})
+    limit = MAX_BEAMS if max_beams is None else max_beams
+    if n > limit:
+        return Bound(-math.inf, method, {"skipped": f"{n} beams > {limit}"})
     return None
 
 
@@ -435,27 +562,35 @@ def fixings(inst: Instance, cert: Certificate, incumbent: float) -> Fixings:
 
 
 def pair_lp_bound(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
-                  deadline: float | None = None, iteration_limit: int | None = None) -> Bound:
+                  deadline: float | None = None, iteration_limit: int | None = None,
+                  neighbours: int | None = None) -> Bound:
     """The pair LP's certified bound (see the module docstring), after ``triangle_rounds`` rounds
     of adding the ``cuts_per_round`` most violated triangle inequalities (a work budget; the
     default 0 is the plain LP). At ``deadline`` (perf_counter) the loop stops with the best
     certified value so far. ``iteration_limit`` caps each solve's dual simplex iterations (a
     work budget): a solve stopped there still gives a certified, weaker bound, because the
-    certificate holds for any multipliers. ``Bound(-inf)`` above ``MAX_BEAMS`` beams."""
-    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline, iteration_limit)[0]
+    certificate holds for any multipliers. ``Bound(-inf)`` above ``MAX_BEAMS`` beams.
+    ``neighbours``: the LP over :func:`sparse_pair_layout` instead (``pair-lp-sparse``, up to
+    ``MAX_SPARSE_BEAMS`` beams; no triangle rounds)."""
+    return pair_lp_certificate(inst, triangle_rounds, cuts_per_round, deadline, iteration_limit,
+                               neighbours)[0]
 
 
 def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round: int = 1500,
-                        deadline: float | None = None, iteration_limit: int | None = None
-                        ) -> tuple[Bound, Certificate | None]:
+                        deadline: float | None = None, iteration_limit: int | None = None,
+                        neighbours: int | None = None) -> tuple[Bound, Certificate | None]:
     """:func:`pair_lp_bound` and the certificate of its best value (None where no model is
     built or no solve finished). With a ``deadline``, HiGHS is also told the time left."""
-    early = _without_a_model(inst, "pair-lp")
+    if neighbours is not None and triangle_rounds:
+        raise ValueError("pair_lp_certificate: triangle rounds need the dense layout (neighbours=None)")
+    method = "pair-lp" if neighbours is None else "pair-lp-sparse"
+    early = _without_a_model(inst, method, None if neighbours is None else MAX_SPARSE_BEAMS)
     if early is not None:
         return early, None
     import highspy
 
-    c, A, lo, hi = _rows(inst)
+    lay = pair_layout(inst) if neighbours is None else sparse_pair_layout(inst, neighbours)
+    c, A, lo, hi = _rows(inst, lay)
     base_rows = A.shape[0]
     h = _highs(c, A, lo, hi)
     if iteration_limit is not None:
@@ -492,15 +627,17 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
         A = sp.vstack([A, csr]).tocsr()
         lo, hi = np.r_[lo, np.full(csr.shape[0], -np.inf)], np.r_[hi, np.zeros(csr.shape[0])]
     if not math.isfinite(best):
-        return Bound(-math.inf, "pair-lp", {"status": str(h.getModelStatus())}), None
+        return Bound(-math.inf, method, {"status": str(h.getModelStatus())}), None
     detail = {"lp_objective": lp_obj, "triangle_rounds": rounds, "cuts": int(A.shape[0] - base_rows)}
+    if neighbours is not None:
+        detail |= {"neighbours": int(neighbours), "pairs": int(lay.iu.size)}
     if stopped:  # the last solve ended at the iteration limit, not at the LP's optimum
         detail["iteration_limit"] = int(iteration_limit)
     if triangle_rounds:  # (seconds since the start, best bound) after each solve: timing only
         detail["profile"] = profile
     value = floor_bound(best, magnitude)
-    bound = Bound(value, "pair-lp" if not rounds else "pair-lp+triangles", detail)
-    return bound, Certificate(value, reduced, pair_layout(inst))
+    bound = Bound(value, method if not rounds else "pair-lp+triangles", detail)
+    return bound, Certificate(value, reduced, lay)
 
 
 def _svec_index(d: int) -> np.ndarray:
@@ -515,16 +652,22 @@ def _svec_index(d: int) -> np.ndarray:
     return idx
 
 
-def shor_rows(n: int, nv: int, idx: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+def shor_rows(n: int, nv: int, idx: np.ndarray,
+              pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+              ) -> tuple[sp.csr_matrix, np.ndarray]:
     """(G, b) with b - G v the PSD-cone vector of P(v) = [1 y'; y Y] over the pair LP's v (y
-    first, then the pairs): the constant at (0, 0), y on the border and the diagonal, Y_ij off
-    it, off-diagonals times sqrt 2. ``idx``: each entry's position in the solver's vector (its
-    own triangle and order; symmetric)."""
-    iu, ju = np.triu_indices(n, 1)
+    first): the constant at (0, 0), y on the border and the diagonal, Y_ij off it, off-diagonals
+    times sqrt 2. ``idx``: each entry's position in the solver's vector (its own triangle and
+    order; symmetric). ``pairs``: (i, j, column of Y_ij) for every off-diagonal entry; by default
+    the dense layout's, every pair in (iu, ju) order right after y."""
+    if pairs is None:
+        iu, ju = np.triu_indices(n, 1)
+        pairs = (iu, ju, n + np.arange(iu.size))
+    iu, ju, col = pairs
     r2 = math.sqrt(2.0)
     k = np.arange(n)
     rows = np.r_[idx[0, k + 1], idx[k + 1, k + 1], idx[iu + 1, ju + 1]]
-    cols = np.r_[k, k, n + np.arange(iu.size)]
+    cols = np.r_[k, k, col]
     vals = np.r_[np.full(n, -r2), np.full(n, -1.0), np.full(iu.size, -r2)]
     size = (n + 1) * (n + 2) // 2
     b = np.zeros(size)

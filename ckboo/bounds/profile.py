@@ -2,7 +2,8 @@
 that run in rounds: what ``scripts/bench_bounds.py --methods`` tabulates and draws.
 
 The methods, cheapest first: the solver-free bound (QCR or combinatorial, whichever is higher),
-the pair LP, the pair LP with triangle rounds, and the Shor SDP solved by SCS. Each point is
+the pair LP, the pair LP with triangle rounds, and the Shor SDP solved by SCS; above 160
+beams, where those are not built, the pair LP and the SDP over the sparse layout. Each point is
 (method, seconds since that method started, work done, certified value); the seconds are a
 timing study, the work (rounds, SCS iterations) decides the value.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import time
 
-from ckboo.bounds.pair_lp import REPORTING_LP_ITERATIONS, pair_lp_bound
+from ckboo.bounds.pair_lp import MAX_BEAMS, REPORTING_LP_ITERATIONS, SPARSE_NEIGHBOURS, pair_lp_bound
 from ckboo.bounds.scs_sdp import SDP_ITERATIONS, scs_sdp_bound
 from ckboo.bounds.solver_free import instance_bound
 from ckboo.core.instance import Instance
@@ -45,4 +46,13 @@ def bound_profile(inst: Instance, sdp_iterations: int = SDP_ITERATIONS,
     points = b.detail.get("profile") or [(time.perf_counter() - t0, 0, b.value)]
     for t, it, v in points:
         add("pair-sdp-scs", t, it, v, str(b.detail.get("skipped", "")))
+    if len(inst.beam_nodes) > MAX_BEAMS:  # the dense models are not built: the sparse layout's
+        t0 = time.perf_counter()
+        b = pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS, neighbours=SPARSE_NEIGHBOURS)
+        add("pair-lp-sparse", time.perf_counter() - t0, 0, b.value, str(b.detail.get("skipped", "")))
+        t0 = time.perf_counter()
+        b = scs_sdp_bound(inst, iterations=sdp_iterations, neighbours=SPARSE_NEIGHBOURS)
+        points = b.detail.get("profile") or [(time.perf_counter() - t0, 0, b.value)]
+        for t, it, v in points:
+            add("pair-sdp-scs-sparse", t, it, v, str(b.detail.get("skipped", "")))
     return rows

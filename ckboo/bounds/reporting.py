@@ -4,8 +4,10 @@ recomputable from the instance file, cached per instance and user.
 
 Why the SDP belongs here: the pair LP alone leaves 9.1 / 3.6 / 7.0 % between itself and the
 best known plans on the patients, so every row's proven gap undersold its plan; the SDP at its
-default work budget proves 1.8 / 0.2 / 0.8 %. It takes 30-60 s per 100-node instance (one core),
+default work budget proves 1.1 / 0.1 / 0.3 %. It takes 30-60 s per 100-node instance (one core),
 once: the value is cached, keyed by the instance's content, this code and the solvers' versions.
+Above 160 beams the dense pair LP is not built; the sparse layout (pairs among each beam's 40
+neighbours, the far ones counted per beam) takes M-300 from the solver-free 46 % to under 2 %.
 """
 
 from __future__ import annotations
@@ -15,7 +17,12 @@ import json
 from importlib.metadata import version
 from pathlib import Path
 
-from ckboo.bounds.pair_lp import REPORTING_LP_ITERATIONS, pair_lp_bound
+from ckboo.bounds.pair_lp import (
+    MAX_BEAMS,
+    REPORTING_LP_ITERATIONS,
+    SPARSE_NEIGHBOURS,
+    pair_lp_bound,
+)
 from ckboo.bounds.scs_sdp import scs_sdp_bound
 from ckboo.bounds.solver_free import Bound, instance_bound
 from ckboo.core.atomic import write_text_atomic
@@ -30,7 +37,9 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
     """The best certified bound a table reports for an instance without running an exact
     solver: the solver-free bounds of :mod:`ckboo.bounds.solver_free`, the pair LP, or its Shor
     SDP (:mod:`ckboo.bounds.scs_sdp`), whichever is highest (the LP and the SDP are built up to
-    ``MAX_BEAMS`` beams and answer -inf above it).
+    ``MAX_BEAMS`` beams and answer -inf above it). Above ``MAX_BEAMS`` the same two over the
+    sparse layout on ``SPARSE_NEIGHBOURS`` neighbours (the LP up to ``MAX_SPARSE_BEAMS`` beams,
+    the SDP up to ``MAX_SPARSE_SDP_BEAMS``: M-300 about 3 minutes, once).
 
     Each has a work budget, so the value is a function of the instance: the LP
     ``REPORTING_LP_ITERATIONS`` dual simplex iterations (stopped there it still certifies a
@@ -45,6 +54,10 @@ def reporting_bound(inst: Instance, cache_dir: Path | None = CACHE_DIR) -> Bound
             pass  # absent or unreadable: recompute (the write below is atomic)
     found = [instance_bound(inst), pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS),
              scs_sdp_bound(inst)]
+    if len(inst.beam_nodes) > MAX_BEAMS:  # too many pairs for the dense layout: the sparse one
+        found += [pair_lp_bound(inst, iteration_limit=REPORTING_LP_ITERATIONS,
+                                neighbours=SPARSE_NEIGHBOURS),
+                  scs_sdp_bound(inst, neighbours=SPARSE_NEIGHBOURS)]
     best = max(found, key=lambda b: b.value)  # the first of equals: the cheapest method
     if path is not None:
         write_text_atomic(path, json.dumps({"value": best.value, "method": best.method,

@@ -31,6 +31,13 @@ differ in the same way.
 Measured at that budget (docs/bounds.md, "Every bound at its work budget"): patient1 10.486
 against the best known 10.604 (without the subtour cuts 10.410, Clarabel's SDP optimum 10.411),
 22-57 s per patient on one core of the 2-core machine (the other busy).
+
+Above 160 beams the SDP lies over the pair LP's sparse layout
+(:func:`ckboo.bounds.pair_lp.sparse_pair_layout`, ``neighbours``): the far pairs are PSD
+entries W_ij >= 0 at their spread, tied to the layout by (N - 1) F_i = sum_far W_ij, and the
+certificate charges them through F's cost (:func:`psd_cost`), split at those rows' multipliers.
+(With the far entries free instead, at no cost, SCS's M has no far entries, and the bound
+loses most of what the SDP adds to the sparse LP.)
 """
 
 from __future__ import annotations
@@ -44,12 +51,15 @@ import scipy.sparse as sp
 
 from ckboo.bounds.pair_lp import (
     Certificate,
+    PairLayout,
     _dual_parts,
     _highs,
     _rows,
     _without_a_model,
+    far_costs,
     pair_layout,
     shor_rows,
+    sparse_pair_layout,
 )
 from ckboo.bounds.solver_free import Bound, floor_bound
 from ckboo.bounds.subtour import check_subtour_rows, subtour_cuts
@@ -61,6 +71,9 @@ SDP_ROUND = 2_000  # SCS iterations between certifications (each a warm-started 
 CERTIFY_LP_ITERATIONS = 100_000  # dual simplex iterations per certification (2,000-8,000 typical)
 SUBTOUR_ROUNDS = 5  # separations after each SCS round (each a warm LP re-solve)
 SUBTOUR_CUTS = 100  # cuts per separation at most
+# the sparse SDP's limit: each iteration is an eigendecomposition of a (beams + 1)-square matrix
+# (15 ms at 301, M-300's 10,000 iterations about 170 s here; seconds each at 2,000 beams)
+MAX_SPARSE_SDP_BEAMS = 400
 
 
 @dataclass(frozen=True)
@@ -73,16 +86,30 @@ class SdpMultipliers:
     psd: np.ndarray
     rows: np.ndarray
     cuts: sp.csr_matrix
+    neighbours: int | None = None  # the sparse layout's (:func:`ckboo.bounds.pair_lp.sparse_pair_layout`)
+    far: np.ndarray | None = None  # sparse: the split of the far pairs' cost (far_costs' ``base``)
 
 
-def psd_cost(inst: Instance, c: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, float]:
-    """(c_M, M_00): c'v - <M, P(v)> = c_M'v - M_00 on every 0/1 point of the pair LP."""
-    lay = pair_layout(inst)
+def sdp_layout(inst: Instance, neighbours: int | None) -> PairLayout:
+    """The pair LP's layout the SDP lies over: dense, or sparse on ``neighbours``."""
+    return pair_layout(inst) if neighbours is None else sparse_pair_layout(inst, neighbours)
+
+
+def psd_cost(inst: Instance, c: np.ndarray, M: np.ndarray, lay: PairLayout | None = None,
+             far: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """(c_M, M_00): c'v - <M, P(v)> = c_M'v - M_00 on every 0/1 point of the pair LP (dense
+    layout by default). In a sparse layout F's cost bounds the far pairs' spread less 2 M_ij
+    (:func:`ckboo.bounds.pair_lp.far_costs`, split at ``far``), so there the objective less
+    <M, P(v)> is at least c_M'v - M_00."""
+    lay = pair_layout(inst) if lay is None else lay
     n = lay.beams.size
     cm = np.array(c, dtype=float)
     d = np.arange(n)
     cm[lay.oy + d] -= 2.0 * M[0, d + 1] + M[d + 1, d + 1]
     cm[lay.oY:lay.oX] -= 2.0 * M[lay.iu + 1, lay.ju + 1]
+    if lay.sparse:
+        a, _ = far_costs(inst, lay, pair_shift=2.0 * M[1:, 1:], base=far)
+        cm[lay.oF:lay.oG] = (inst.n_beams - 1.0) * a
     return cm, float(M[0, 0])
 
 
@@ -92,13 +119,14 @@ def certified_value(inst: Instance, mult: SdpMultipliers, program: tuple | None 
     on every sequence's objective for any symmetric M and any row multipliers (M's negative
     eigenvalues are charged, not trusted away). ``program``: the pair LP's (c, A, lo, hi) where
     the caller has it."""
-    c, A, lo, hi = program if program is not None else _rows(inst)
-    check_subtour_rows(pair_layout(inst), mult.cuts)
+    lay = sdp_layout(inst, mult.neighbours)
+    c, A, lo, hi = program if program is not None else _rows(inst, lay)
+    check_subtour_rows(lay, mult.cuts)
     k = mult.cuts.shape[0]
     A = sp.vstack([A, mult.cuts]).tocsr()
     lo, hi = np.r_[lo, np.full(k, -np.inf)], np.r_[hi, np.zeros(k)]
     M = 0.5 * (mult.psd + mult.psd.T)
-    cm, m00 = psd_cost(inst, c, M)
+    cm, m00 = psd_cost(inst, c, M, lay, mult.far)
     value, magnitude, red = _dual_parts(cm, A, lo, hi, mult.rows)
     mu = float(np.linalg.eigvalsh(M)[0])
     value -= m00 + max(0.0, -mu) * (1.0 + inst.n_beams)
@@ -128,63 +156,94 @@ def _clip_psd(M: np.ndarray) -> np.ndarray:
     return (V * np.maximum(w, 0.0)) @ V.T
 
 
-def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix
-                 ) -> tuple[dict, dict, int, int, np.ndarray]:
+def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairLayout
+                 ) -> tuple[dict, dict, int, int, np.ndarray, int]:
     """The SDP in SCS's form min c'v, G v + s = b, s in K (zero, nonnegative, PSD), over the pair
     LP's variables, with its cuts and the 0..1 box as rows; returns (data, cone, where the cuts'
-    rows end, where the PSD rows start, PSD index)."""
+    rows end, where the PSD rows start, PSD index, where the far rows start).
+
+    A sparse layout's far pairs enter as variables W_ij >= 0 after v, in P(v) and at their own
+    spread, tied to the layout by (N - 1) F_i = sum_{far j} W_ij (F's cost is then W's): the
+    dense SDP less the far pairs' RLT rows. The certificate charges the far pairs through F's
+    cost, split by these rows' multipliers (:func:`ckboo.bounds.pair_lp.far_costs`)."""
     c, A, lo, hi = program
     n, nv = len(inst.beam_nodes), c.size
     eq = lo == hi
     d = n + 1
     idx = _lower_index(d)
-    G_psd, b_psd = shor_rows(n, nv, idx)
-    eye = sp.identity(nv, format="csr")
-    G = sp.vstack([A[eq], A[~eq], cuts, eye, -eye, G_psd]).tocsc()
-    b = np.r_[hi[eq], hi[~eq], np.zeros(cuts.shape[0]), np.ones(nv), np.zeros(nv), b_psd]
-    n_zero, n_nonneg = int(eq.sum()), int((~eq).sum()) + cuts.shape[0] + 2 * nv
-    cuts_end = int(eq.sum()) + int((~eq).sum()) + cuts.shape[0]
-    return (dict(A=G, b=b, c=c), dict(z=n_zero, l=n_nonneg, s=[d]), cuts_end, n_zero + n_nonneg,
-            idx)
+    pairs, extra, cost = None, 0, c
+    link = sp.csr_matrix((0, nv))
+    if lay.sparse:
+        far = np.triu(np.ones((n, n), dtype=bool), 1)
+        far[lay.iu, lay.ju] = False
+        fi, fj = np.nonzero(far)
+        extra = fi.size
+        pairs = (np.r_[lay.iu, fi], np.r_[lay.ju, fj],
+                 np.r_[lay.oY + np.arange(lay.iu.size), nv + np.arange(extra)])
+        w = nv + np.arange(extra)
+        link = sp.csr_matrix((np.r_[np.full(n, inst.n_beams - 1.0), -np.ones(2 * extra)],
+                              (np.r_[np.arange(n), fi, fj], np.r_[lay.oF + np.arange(n), w, w])),
+                             shape=(n, nv + extra))
+        B = inst.beam_nodes
+        cost = np.r_[c, np.asarray(inst.spread[B[fi], B[fj]], dtype=float)]
+        cost[lay.oF:lay.oG] = 0.0
+    G_psd, b_psd = shor_rows(n, nv + extra, idx, pairs)
+    wide = sp.hstack([sp.vstack([A[eq], A[~eq], cuts]),
+                      sp.csr_matrix((A.shape[0] + cuts.shape[0], extra))]).tocsr()
+    n_eq = int(eq.sum())
+    G = sp.vstack([wide[:n_eq], link, wide[n_eq:], sp.eye(nv, nv + extra), -sp.eye(nv, nv + extra),
+                   -sp.eye(extra, nv + extra, nv), G_psd]).tocsc()
+    b = np.r_[hi[eq], np.zeros(link.shape[0]), hi[~eq], np.zeros(cuts.shape[0]), np.ones(nv),
+              np.zeros(nv + extra), b_psd]
+    n_zero = n_eq + link.shape[0]
+    n_nonneg = int((~eq).sum()) + cuts.shape[0] + 2 * nv + extra
+    cuts_end = n_zero + int((~eq).sum()) + cuts.shape[0]
+    return (dict(A=G, b=b, c=cost), dict(z=n_zero, l=n_nonneg, s=[d]), cuts_end,
+            n_zero + n_nonneg, idx, n_eq)
 
 
 def scs_sdp_bound(inst: Instance, iterations: int = SDP_ITERATIONS, round_iterations: int = SDP_ROUND,
-                  deadline: float | None = None) -> Bound:
+                  deadline: float | None = None, neighbours: int | None = None) -> Bound:
     """The certified Shor SDP bound after ``iterations`` SCS iterations (a work budget; see the
-    module docstring). ``Bound(-inf)`` above ``pair_lp.MAX_BEAMS`` beams."""
-    return scs_sdp_certificate(inst, iterations, round_iterations, deadline)[0]
+    module docstring). ``neighbours``: over the sparse layout on that many neighbours per beam
+    (``pair-sdp-scs-sparse``, up to ``MAX_SPARSE_SDP_BEAMS`` beams), else dense (up to
+    ``pair_lp.MAX_BEAMS``); ``Bound(-inf)`` above the limit."""
+    return scs_sdp_certificate(inst, iterations, round_iterations, deadline, neighbours)[0]
 
 
 def scs_sdp_certificate(inst: Instance, iterations: int = SDP_ITERATIONS,
-                        round_iterations: int = SDP_ROUND, deadline: float | None = None
+                        round_iterations: int = SDP_ROUND, deadline: float | None = None,
+                        neighbours: int | None = None
                         ) -> tuple[Bound, Certificate | None, SdpMultipliers | None]:
     """:func:`scs_sdp_bound`, the reduced costs of its best certificate (for
     :func:`ckboo.bounds.pair_lp.fixings`) and the multipliers it is recomputed from. At
     ``deadline`` (perf_counter) the rounds stop with the best certified value so far."""
-    early = _without_a_model(inst, "pair-sdp-scs")
+    method = "pair-sdp-scs" if neighbours is None else "pair-sdp-scs-sparse"
+    early = _without_a_model(inst, method, None if neighbours is None else MAX_SPARSE_SDP_BEAMS)
     if early is not None:
         return early, None, None
     with blas_threads(1):  # SCS's projections and the eigendecompositions: the same sums on any load
-        return _scs_sdp_certificate(inst, iterations, round_iterations, deadline)
+        return _scs_sdp_certificate(inst, iterations, round_iterations, deadline, neighbours, method)
 
 
 def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
-                         deadline: float | None
+                         deadline: float | None, neighbours: int | None, method: str
                          ) -> tuple[Bound, Certificate | None, SdpMultipliers | None]:
     import highspy
     import scs
 
     t0 = time.perf_counter()
-    program = _rows(inst)
+    lay = sdp_layout(inst, neighbours)
+    program = _rows(inst, lay)
     c, A, lo, hi = program
-    lay = pair_layout(inst)
+    n_beams = lay.beams.size
     cuts = sp.csr_matrix((0, c.size))
     h = _highs(c, A, lo, hi)
     h.setOptionValue("simplex_iteration_limit", CERTIFY_LP_ITERATIONS)
     best = (-math.inf, 0.0, None, None)
     profile, done, warm = [], 0, None
 
-    def certify(M: np.ndarray) -> np.ndarray | None:
+    def certify(M: np.ndarray, far: np.ndarray | None) -> np.ndarray | None:
         """The LP with cost c_M over the pair LP and its cuts; keeps the best certificate and
         returns the LP's point (None when it gave no multipliers)."""
         nonlocal best
@@ -194,7 +253,7 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
         sol = h.getSolution()
         if not sol.dual_valid:
             return None
-        mult = SdpMultipliers(M, np.asarray(sol.row_dual, dtype=float), cuts)
+        mult = SdpMultipliers(M, np.asarray(sol.row_dual, dtype=float), cuts, neighbours, far)
         value, magnitude, red = certified_value(inst, mult, program)
         if value > best[0]:
             best = (value, magnitude, red, mult)
@@ -208,7 +267,7 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
             if left <= 0:
                 break
             limits["time_limit_secs"] = left
-        data, cone, cuts_end, psd_at, idx = _scs_problem(inst, program, cuts)
+        data, cone, cuts_end, psd_at, idx, far_at = _scs_problem(inst, program, cuts, lay)
         solver = scs.SCS(data, cone, verbose=False, max_iters=step, eps_abs=1e-12, eps_rel=1e-12,
                          eps_infeas=1e-12, **limits)
         out = solver.solve(warm_start=warm is not None, **(warm or {}))
@@ -218,10 +277,11 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
         if not np.all(np.isfinite(y)):
             break
         M = _clip_psd(_unpack(y[psd_at:], idx.shape[0], idx))
-        cm, _ = psd_cost(inst, c, M)
+        far = y[far_at:far_at + n_beams] if lay.sparse else None
+        cm, _ = psd_cost(inst, c, M, lay, far)
         h.changeColsCost(cm.size, np.arange(cm.size, dtype=np.int32), cm)
         added = 0
-        point = certify(M)
+        point = certify(M, far)
         for _ in range(SUBTOUR_ROUNDS):  # subtour cuts at the LP's point, re-solved warm
             if point is None or (deadline is not None and time.perf_counter() >= deadline):
                 break
@@ -232,20 +292,22 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
                       np.zeros(new.shape[0]), new.nnz, new.indptr[:-1], new.indices, new.data)
             cuts = sp.vstack([cuts, new]).tocsr()
             added += new.shape[0]
-            point = certify(M)
+            point = certify(M, far)
         # the next SCS round starts where this one ended, the new cuts' multipliers at 0
         x = np.asarray(out["x"])
         new_rows = cuts[cuts.shape[0] - added:]
         warm = {"x": x,
                 "y": np.r_[y[:cuts_end], np.zeros(added), y[cuts_end:]],
-                "s": np.r_[out["s"][:cuts_end], np.maximum(0.0, -(new_rows @ x)), out["s"][cuts_end:]]}
+                "s": np.r_[out["s"][:cuts_end], np.maximum(0.0, -(new_rows @ x[:c.size])),
+                       out["s"][cuts_end:]]}
         profile.append((round(time.perf_counter() - t0, 3), done, floor_bound(best[0], best[1])))
         if ran < step and not added:  # converged to SCS's tolerance, or its clock ran out
             break
     value, magnitude, red, mult = best
     if not math.isfinite(value):
-        return Bound(-math.inf, "pair-sdp-scs", {"status": "no certified round"}), None, None
-    bound = Bound(floor_bound(value, magnitude), "pair-sdp-scs",
-                  {"scs_iterations": done, "subtour_cuts": int(mult.cuts.shape[0]),
+        return Bound(-math.inf, method, {"status": "no certified round"}), None, None
+    detail = {} if neighbours is None else {"neighbours": int(neighbours), "pairs": int(lay.iu.size)}
+    bound = Bound(floor_bound(value, magnitude), method,
+                  {**detail, "scs_iterations": done, "subtour_cuts": int(mult.cuts.shape[0]),
                    "profile": profile})
     return bound, Certificate(bound.value, red, lay), mult

@@ -59,11 +59,11 @@ def table1(result: RunResult, items: Sequence[LoadedInstance] = (), *,
             row["error"] = errors[job.instance.name]
         rows.append(row)
         instances.setdefault(job.instance.name, job.instance)
-    _proven_gaps(rows, instances)
+    proven_gaps(rows, instances)
     return pd.DataFrame(rows, columns=TABLE1_COLUMNS)
 
 
-def _proven_gaps(rows: list[dict[str, Any]], instances: Mapping[str, Instance]) -> None:
+def proven_gaps(rows: list[dict[str, Any]], instances: Mapping[str, Instance]) -> None:
     """Every row with an objective gets the best certified bound known for its instance and its gap
     to it: the instance's own bound (:func:`ckboo.bounds.reporting.reporting_bound`: the best of
     the solver-free bounds, the pair LP and its Shor SDP) or a bound an exact solver proved in this run
