@@ -132,6 +132,11 @@ def sparse_pair_layout(inst: Instance, neighbours: int) -> PairLayout:
     return _layout(inst, *neighbour_pairs(inst, neighbours), sparse=True)
 
 
+def layout_for(inst: Instance, neighbours: int | None) -> PairLayout:
+    """The dense layout (``neighbours`` None) or the sparse one on that many neighbours."""
+    return pair_layout(inst) if neighbours is None else sparse_pair_layout(inst, neighbours)
+
+
 def _layout(inst: Instance, iu: np.ndarray, ju: np.ndarray, sparse: bool) -> PairLayout:
     B = inst.beam_nodes
     n = len(B)
@@ -175,8 +180,7 @@ def _model(inst: Instance, lay: PairLayout | None = None
     n = len(B)
     iu, ju, xi, xj, hb = lay.iu, lay.ju, lay.xi, lay.xj, lay.hb
     npair, nx, nh = iu.size, xi.size, hb.size
-    dist = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
-                      np.where(inst.allowed.T, inst.dist.T, np.inf))
+    dist = undirected_legs(inst)
     closed = lay.closed
     oy, oY, oX, oh, oe, nv = lay.oy, lay.oY, lay.oX, lay.oh, lay.oe, lay.nv
 
@@ -274,17 +278,29 @@ def _model(inst: Instance, lay: PairLayout | None = None
     return c, A_ub, b_ub_v, A_eq, np.asarray(b_eq)
 
 
+def undirected_legs(inst: Instance) -> np.ndarray:
+    """Node-by-node cost of an undirected edge: its cheaper allowed direction (inf where neither
+    is allowed), as the model's X and h charge it."""
+    return np.minimum(np.where(inst.allowed, inst.dist, np.inf),
+                      np.where(inst.allowed.T, inst.dist.T, np.inf))
+
+
+def far_mask(lay: PairLayout) -> np.ndarray:
+    """beams x beams: i and j differ and are not a pair of the layout (symmetric)."""
+    n = lay.beams.size
+    far = ~np.eye(n, dtype=bool)
+    far[lay.iu, lay.ju] = far[lay.ju, lay.iu] = False
+    return far
+
+
 def far_caps(inst: Instance, lay: PairLayout) -> tuple[np.ndarray, np.ndarray]:
     """The most F_i and G_i can be on a 0/1 point of a sparse layout: i's far partners over
     N - 1, and half its allowed far legs, each at most 1."""
     B = inst.beam_nodes
-    n = len(B)
-    paired = np.bincount(lay.iu, minlength=n) + np.bincount(lay.ju, minlength=n)
+    far = far_mask(lay)
     ok = (inst.allowed | inst.allowed.T)[np.ix_(B, B)]
-    ok[lay.iu, lay.ju] = ok[lay.ju, lay.iu] = False
-    far_partners = n - 1 - paired
-    return (np.minimum(1.0, far_partners / max(1.0, inst.n_beams - 1.0)),
-            np.minimum(1.0, ok.sum(axis=1) / 2.0))
+    return (np.minimum(1.0, far.sum(axis=1) / max(1.0, inst.n_beams - 1.0)),
+            np.minimum(1.0, (far & ok).sum(axis=1) / 2.0))
 
 
 def far_costs(inst: Instance, lay: PairLayout, pair_shift: np.ndarray | None = None,
@@ -297,17 +313,13 @@ def far_costs(inst: Instance, lay: PairLayout, pair_shift: np.ndarray | None = N
     i's shortest allowed far leg. Either is 0 where i has no far partner (F_i, G_i are then 0)."""
     B = inst.beam_nodes
     n = len(B)
-    far = ~np.eye(n, dtype=bool)
-    far[lay.iu, lay.ju] = far[lay.ju, lay.iu] = False
+    far = far_mask(lay)
     r = np.array(inst.spread[np.ix_(B, B)], dtype=float)
     if pair_shift is not None:
         r = r - pair_shift
     u = np.zeros(n) if base is None else np.asarray(base, dtype=float)
-    ok = (inst.allowed | inst.allowed.T)[np.ix_(B, B)]
-    d = np.minimum(np.where(inst.allowed, inst.dist, np.inf),
-                   np.where(inst.allowed.T, inst.dist.T, np.inf))[np.ix_(B, B)]
     a = u + 0.5 * np.where(far, r - u[:, None] - u[None, :], np.inf).min(axis=1)
-    b = 0.5 * np.where(far & ok, d, np.inf).min(axis=1)
+    b = 0.5 * np.where(far, undirected_legs(inst)[np.ix_(B, B)], np.inf).min(axis=1)
     return np.where(np.isfinite(a), a, 0.0), np.where(np.isfinite(b), b, 0.0)
 
 
@@ -589,7 +601,7 @@ def pair_lp_certificate(inst: Instance, triangle_rounds: int = 0, cuts_per_round
         return early, None
     import highspy
 
-    lay = pair_layout(inst) if neighbours is None else sparse_pair_layout(inst, neighbours)
+    lay = layout_for(inst, neighbours)
     c, A, lo, hi = _rows(inst, lay)
     base_rows = A.shape[0]
     h = _highs(c, A, lo, hi)

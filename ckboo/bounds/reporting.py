@@ -6,7 +6,7 @@ Why the SDP belongs here: the pair LP alone leaves 9.1 / 3.6 / 7.0 % between its
 best known plans on the patients, so every row's proven gap undersold its plan; the SDP at its
 default work budget proves 1.1 / 0.1 / 0.3 %. It takes 30-60 s per 100-node instance (one core),
 once: the value is cached, keyed by the instance's content, this code and the solvers' versions.
-Above 160 beams the dense pair LP is not built; the sparse layout (pairs among each beam's 40
+Above 160 beams the dense pair LP is not built; the sparse layout (pairs among each beam's 80
 neighbours, the far ones counted per beam) takes M-300 from the solver-free 46 % to under 2 %.
 """
 

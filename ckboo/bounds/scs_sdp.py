@@ -57,9 +57,10 @@ from ckboo.bounds.pair_lp import (
     _rows,
     _without_a_model,
     far_costs,
+    far_mask,
+    layout_for,
     pair_layout,
     shor_rows,
-    sparse_pair_layout,
 )
 from ckboo.bounds.solver_free import Bound, floor_bound
 from ckboo.bounds.subtour import check_subtour_rows, subtour_cuts
@@ -90,11 +91,6 @@ class SdpMultipliers:
     far: np.ndarray | None = None  # sparse: the split of the far pairs' cost (far_costs' ``base``)
 
 
-def sdp_layout(inst: Instance, neighbours: int | None) -> PairLayout:
-    """The pair LP's layout the SDP lies over: dense, or sparse on ``neighbours``."""
-    return pair_layout(inst) if neighbours is None else sparse_pair_layout(inst, neighbours)
-
-
 def psd_cost(inst: Instance, c: np.ndarray, M: np.ndarray, lay: PairLayout | None = None,
              far: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(c_M, M_00): c'v - <M, P(v)> = c_M'v - M_00 on every 0/1 point of the pair LP (dense
@@ -119,7 +115,7 @@ def certified_value(inst: Instance, mult: SdpMultipliers, program: tuple | None 
     on every sequence's objective for any symmetric M and any row multipliers (M's negative
     eigenvalues are charged, not trusted away). ``program``: the pair LP's (c, A, lo, hi) where
     the caller has it."""
-    lay = sdp_layout(inst, mult.neighbours)
+    lay = layout_for(inst, mult.neighbours)
     c, A, lo, hi = program if program is not None else _rows(inst, lay)
     check_subtour_rows(lay, mult.cuts)
     k = mult.cuts.shape[0]
@@ -174,9 +170,7 @@ def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairL
     pairs, extra, cost = None, 0, c
     link = sp.csr_matrix((0, nv))
     if lay.sparse:
-        far = np.triu(np.ones((n, n), dtype=bool), 1)
-        far[lay.iu, lay.ju] = False
-        fi, fj = np.nonzero(far)
+        fi, fj = np.nonzero(np.triu(far_mask(lay), 1))
         extra = fi.size
         pairs = (np.r_[lay.iu, fi], np.r_[lay.ju, fj],
                  np.r_[lay.oY + np.arange(lay.iu.size), nv + np.arange(extra)])
@@ -233,7 +227,7 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
     import scs
 
     t0 = time.perf_counter()
-    lay = sdp_layout(inst, neighbours)
+    lay = layout_for(inst, neighbours)
     program = _rows(inst, lay)
     c, A, lo, hi = program
     n_beams = lay.beams.size
