@@ -334,15 +334,20 @@ def dual_value(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, 
     return _dual_parts(c, A, lo, hi, lam)[:2]
 
 
-def _dual_parts(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray
-                ) -> tuple[float, float, np.ndarray]:
-    """:func:`dual_value`'s (value, magnitude) and the reduced costs c - A' lam behind them."""
+def _dual_parts(c: np.ndarray, A: sp.csr_matrix, lo: np.ndarray, hi: np.ndarray, lam: np.ndarray,
+                box: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, float, np.ndarray]:
+    """:func:`dual_value`'s (value, magnitude) and the reduced costs c - A' lam behind them.
+    ``box``: the columns' (lower, upper) where some are fixed (a node of a branch and bound;
+    0 <= v <= 1 otherwise)."""
     lam = np.where(np.isinf(lo), np.minimum(lam, 0.0), lam)
     lam = np.where(np.isinf(hi), np.maximum(lam, 0.0), lam)
     with np.errstate(invalid="ignore"):
         row = np.minimum(np.where(lam != 0, lam * lo, 0.0), np.where(lam != 0, lam * hi, 0.0))
     red = c - A.T @ lam
-    value = float(row.sum()) + float(np.minimum(red, 0.0).sum())
+    if box is None:
+        value = float(row.sum()) + float(np.minimum(red, 0.0).sum())
+    else:
+        value = float(row.sum()) + float(np.minimum(red * box[0], red * box[1]).sum())
     magnitude = float(np.abs(lam).sum() + np.abs(c).sum())
     return value, magnitude, red
 

@@ -89,6 +89,22 @@ class SdpMultipliers:
     cuts: sp.csr_matrix
     neighbours: int | None = None  # the sparse layout's (:func:`ckboo.bounds.pair_lp.sparse_pair_layout`)
     far: np.ndarray | None = None  # sparse: the split of the far pairs' cost (far_costs' ``base``)
+    # a node of the branch and bound over beams (ckboo.bounds.beam_branch): the bound holds for
+    # the sequences that use every beam of ``beams_in`` and none of ``beams_out`` (node ids)
+    beams_in: frozenset[int] = frozenset()
+    beams_out: frozenset[int] = frozenset()
+
+
+def beam_box(lay: PairLayout, beams_in: frozenset[int], beams_out: frozenset[int]
+             ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The columns' (lower, upper) with those beams' y fixed at 1 and 0 (None: none fixed)."""
+    if not beams_in and not beams_out:
+        return None
+    pos = {int(b): k for k, b in enumerate(lay.beams)}
+    lower, upper = np.zeros(lay.nv), np.ones(lay.nv)
+    lower[[lay.oy + pos[b] for b in beams_in]] = 1.0
+    upper[[lay.oy + pos[b] for b in beams_out]] = 0.0
+    return lower, upper
 
 
 def psd_cost(inst: Instance, c: np.ndarray, M: np.ndarray, lay: PairLayout | None = None,
@@ -123,7 +139,8 @@ def certified_value(inst: Instance, mult: SdpMultipliers, program: tuple | None 
     lo, hi = np.r_[lo, np.full(k, -np.inf)], np.r_[hi, np.zeros(k)]
     M = 0.5 * (mult.psd + mult.psd.T)
     cm, m00 = psd_cost(inst, c, M, lay, mult.far)
-    value, magnitude, red = _dual_parts(cm, A, lo, hi, mult.rows)
+    box = beam_box(lay, mult.beams_in, mult.beams_out)
+    value, magnitude, red = _dual_parts(cm, A, lo, hi, mult.rows, box)
     mu = float(np.linalg.eigvalsh(M)[0])
     value -= m00 + max(0.0, -mu) * (1.0 + inst.n_beams)
     return value, magnitude + float(np.abs(M).sum()), red
@@ -152,7 +169,8 @@ def _clip_psd(M: np.ndarray) -> np.ndarray:
     return (V * np.maximum(w, 0.0)) @ V.T
 
 
-def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairLayout
+def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairLayout,
+                 box: tuple[np.ndarray, np.ndarray] | None = None
                  ) -> tuple[dict, dict, int, int, np.ndarray, int]:
     """The SDP in SCS's form min c'v, G v + s = b, s in K (zero, nonnegative, PSD), over the pair
     LP's variables, with its cuts and the 0..1 box as rows; returns (data, cone, where the cuts'
@@ -161,7 +179,8 @@ def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairL
     A sparse layout's far pairs enter as variables W_ij >= 0 after v, in P(v) and at their own
     spread, tied to the layout by (N - 1) F_i = sum_{far j} W_ij (F's cost is then W's): the
     dense SDP less the far pairs' RLT rows. The certificate charges the far pairs through F's
-    cost, split by these rows' multipliers (:func:`ckboo.bounds.pair_lp.far_costs`)."""
+    cost, split by these rows' multipliers (:func:`ckboo.bounds.pair_lp.far_costs`). ``box``:
+    the columns' bounds where a node fixes some (:func:`beam_box`)."""
     c, A, lo, hi = program
     n, nv = len(inst.beam_nodes), c.size
     eq = lo == hi
@@ -187,8 +206,9 @@ def _scs_problem(inst: Instance, program: tuple, cuts: sp.csr_matrix, lay: PairL
     n_eq = int(eq.sum())
     G = sp.vstack([wide[:n_eq], link, wide[n_eq:], sp.eye(nv, nv + extra), -sp.eye(nv, nv + extra),
                    -sp.eye(extra, nv + extra, nv), G_psd]).tocsc()
-    b = np.r_[hi[eq], np.zeros(link.shape[0]), hi[~eq], np.zeros(cuts.shape[0]), np.ones(nv),
-              np.zeros(nv + extra), b_psd]
+    upper, neg_lower = (np.ones(nv), np.zeros(nv)) if box is None else (box[1], -box[0])
+    b = np.r_[hi[eq], np.zeros(link.shape[0]), hi[~eq], np.zeros(cuts.shape[0]), upper,
+              neg_lower, np.zeros(extra), b_psd]
     n_zero = n_eq + link.shape[0]
     n_nonneg = int((~eq).sum()) + cuts.shape[0] + 2 * nv + extra
     cuts_end = n_zero + int((~eq).sum()) + cuts.shape[0]
@@ -212,17 +232,41 @@ def scs_sdp_certificate(inst: Instance, iterations: int = SDP_ITERATIONS,
     """:func:`scs_sdp_bound`, the reduced costs of its best certificate (for
     :func:`ckboo.bounds.pair_lp.fixings`) and the multipliers it is recomputed from. At
     ``deadline`` (perf_counter) the rounds stop with the best certified value so far."""
+    return scs_sdp_node(inst, iterations, round_iterations, deadline, neighbours)[:3]
+
+
+@dataclass(frozen=True)
+class SdpStart:
+    """Where an SCS solve ended, for a solve of the same rows with more columns fixed (a child
+    node of :mod:`ckboo.bounds.beam_branch`) to start from: its subtour cuts, SCS's (x, y, s)
+    and the beams' y in SCS's primal point (the branching signal)."""
+
+    cuts: sp.csr_matrix
+    warm: dict
+    beams_y: np.ndarray
+
+
+def scs_sdp_node(inst: Instance, iterations: int = SDP_ITERATIONS, round_iterations: int = SDP_ROUND,
+                 deadline: float | None = None, neighbours: int | None = None,
+                 beams_in: frozenset[int] = frozenset(), beams_out: frozenset[int] = frozenset(),
+                 start: SdpStart | None = None
+                 ) -> tuple[Bound, Certificate | None, SdpMultipliers | None, SdpStart | None]:
+    """:func:`scs_sdp_certificate` over the sequences that use every beam of ``beams_in`` and
+    none of ``beams_out`` (their y fixed in SCS's box and in the certifying LP), started from
+    ``start`` (a parent node's), and where this solve ended."""
     method = "pair-sdp-scs" if neighbours is None else "pair-sdp-scs-sparse"
     early = _without_a_model(inst, method, None if neighbours is None else MAX_SPARSE_SDP_BEAMS)
     if early is not None:
-        return early, None, None
+        return early, None, None, None
     with blas_threads(1):  # SCS's projections and the eigendecompositions: the same sums on any load
-        return _scs_sdp_certificate(inst, iterations, round_iterations, deadline, neighbours, method)
+        return _scs_sdp_certificate(inst, iterations, round_iterations, deadline, neighbours, method,
+                                    frozenset(beams_in), frozenset(beams_out), start)
 
 
 def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
-                         deadline: float | None, neighbours: int | None, method: str
-                         ) -> tuple[Bound, Certificate | None, SdpMultipliers | None]:
+                         deadline: float | None, neighbours: int | None, method: str,
+                         beams_in: frozenset[int], beams_out: frozenset[int], start: SdpStart | None
+                         ) -> tuple[Bound, Certificate | None, SdpMultipliers | None, SdpStart | None]:
     import highspy
     import scs
 
@@ -231,11 +275,19 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
     program = _rows(inst, lay)
     c, A, lo, hi = program
     n_beams = lay.beams.size
-    cuts = sp.csr_matrix((0, c.size))
+    cuts = sp.csr_matrix((0, c.size)) if start is None else start.cuts
+    box = beam_box(lay, beams_in, beams_out)
     h = _highs(c, A, lo, hi)
     h.setOptionValue("simplex_iteration_limit", CERTIFY_LP_ITERATIONS)
+    if box is not None:
+        cols = np.flatnonzero((box[0] > 0) | (box[1] < 1)).astype(np.int32)
+        h.changeColsBounds(cols.size, cols, box[0][cols], box[1][cols])
+    if cuts.shape[0]:
+        h.addRows(cuts.shape[0], np.full(cuts.shape[0], -highspy.kHighsInf), np.zeros(cuts.shape[0]),
+                  cuts.nnz, cuts.indptr[:-1], cuts.indices, cuts.data)
     best = (-math.inf, 0.0, None, None)
-    profile, done, warm = [], 0, None
+    profile, done, warm = [], 0, None if start is None else start.warm
+    ended = start
 
     def certify(M: np.ndarray, far: np.ndarray | None) -> np.ndarray | None:
         """The LP with cost c_M over the pair LP and its cuts; keeps the best certificate and
@@ -247,7 +299,8 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
         sol = h.getSolution()
         if not sol.dual_valid:
             return None
-        mult = SdpMultipliers(M, np.asarray(sol.row_dual, dtype=float), cuts, neighbours, far)
+        mult = SdpMultipliers(M, np.asarray(sol.row_dual, dtype=float), cuts, neighbours, far,
+                              beams_in, beams_out)
         value, magnitude, red = certified_value(inst, mult, program)
         if value > best[0]:
             best = (value, magnitude, red, mult)
@@ -261,7 +314,7 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
             if left <= 0:
                 break
             limits["time_limit_secs"] = left
-        data, cone, cuts_end, psd_at, idx, far_at = _scs_problem(inst, program, cuts, lay)
+        data, cone, cuts_end, psd_at, idx, far_at = _scs_problem(inst, program, cuts, lay, box)
         solver = scs.SCS(data, cone, verbose=False, max_iters=step, eps_abs=1e-12, eps_rel=1e-12,
                          eps_infeas=1e-12, **limits)
         out = solver.solve(warm_start=warm is not None, **(warm or {}))
@@ -294,14 +347,16 @@ def _scs_sdp_certificate(inst: Instance, iterations: int, round_iterations: int,
                 "y": np.r_[y[:cuts_end], np.zeros(added), y[cuts_end:]],
                 "s": np.r_[out["s"][:cuts_end], np.maximum(0.0, -(new_rows @ x[:c.size])),
                        out["s"][cuts_end:]]}
-        profile.append((round(time.perf_counter() - t0, 3), done, floor_bound(best[0], best[1])))
+        ended = SdpStart(cuts, warm, x[lay.oy:lay.oY].copy())
+        certified = floor_bound(best[0], best[1]) if math.isfinite(best[0]) else -math.inf
+        profile.append((round(time.perf_counter() - t0, 3), done, certified))
         if ran < step and not added:  # converged to SCS's tolerance, or its clock ran out
             break
     value, magnitude, red, mult = best
     if not math.isfinite(value):
-        return Bound(-math.inf, method, {"status": "no certified round"}), None, None
+        return Bound(-math.inf, method, {"status": "no certified round"}), None, None, ended
     detail = {} if neighbours is None else {"neighbours": int(neighbours), "pairs": int(lay.iu.size)}
     bound = Bound(floor_bound(value, magnitude), method,
                   {**detail, "scs_iterations": done, "subtour_cuts": int(mult.cuts.shape[0]),
                    "profile": profile})
-    return bound, Certificate(bound.value, red, lay), mult
+    return bound, Certificate(bound.value, red, lay), mult, ended
