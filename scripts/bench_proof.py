@@ -17,9 +17,9 @@ settings and the bounds' code: an interrupted run resumes at the next instance),
     python scripts/bench_proof.py --workers 2
     python scripts/bench_proof.py --set validation --count 10 --deadline-s 600 --workers 2
 
-``--instances a,b`` runs those only (into the store, no tables): the committed study ran one
-process per patient, two at once on 2 cores (``--instances patient2 --workers 1``, ...), then
-``--workers 1`` over the set to write its tables from the store.
+``--instances a,b`` runs those only, and the tables hold those: the committed study ran one
+process per instance list, two at once on 2 cores (``--instances patient2 --workers 1``, ...),
+then read them back from the store into the tables (the same command over the lists at once).
 """
 
 from __future__ import annotations
@@ -61,10 +61,8 @@ def best_known_plans(table: Path = RESULTS_DIR / "table1.csv") -> dict[str, list
     return {r.instance: [int(b) for b in str(r.sequence).split()] for r in rows.itertuples()}
 
 
-def prove(path: Path, sequence: list[int], settings: dict, store: Path, keep_stored: bool = False) -> dict:
-    """One instance's search, or its stored result when the key matches. ``keep_stored``: also
-    a stored result of other code (for the same instance, incumbent and settings where it
-    records them), marked ``current_code`` false in the tables."""
+def prove(path: Path, sequence: list[int], settings: dict, store: Path) -> dict:
+    """One instance's search, or its stored result when the key matches."""
     inst = load_instance(path)
     what = json.loads(json.dumps([inst.content_hash, sequence, settings]))
     code = cached_code_version("ckboo.bounds.beam_branch")
@@ -72,8 +70,8 @@ def prove(path: Path, sequence: list[int], settings: dict, store: Path, keep_sto
     f = store / f"{path.stem}.json"
     if f.exists():
         d = json.loads(f.read_text())
-        if d.get("key") == key or keep_stored and d.get("what", what) == what:
-            return {**d, "current_code": d.get("key") == key}
+        if d.get("key") == key:
+            return d
     deadline = time.perf_counter() + settings["deadline_s"]
     r = branch_and_bound(inst, sequence, root_iterations=settings["root_iterations"],
                          node_iterations=settings["node_iterations"], max_nodes=settings["max_nodes"],
@@ -87,15 +85,15 @@ def prove(path: Path, sequence: list[int], settings: dict, store: Path, keep_sto
          "regions": dict(sorted(Counter(why for *_, why in r.regions).items())),
          "tree": [[list(b_in), list(b_out), bound, why] for b_in, b_out, bound, why in r.regions]}
     write_text_atomic(f, json.dumps(d))
-    return {**d, "current_code": True}
+    return d
 
 
 def plot(profile: pd.DataFrame, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, g in profile.groupby("instance"):
-        ax.plot(g["t_s"], g["gap_pct"].clip(lower=1e-3), label=name)
+        ax.plot(g["t_s"], g["gap_pct"].clip(lower=1e-3), marker=".", ms=4, label=name)
     ax.axhline(0.01, color="k", lw=0.8, ls="--", label="0.01 % (proof)")
-    ax.set(xlabel="seconds (2 cores)", ylabel="proven gap of the best known, %", yscale="log",
+    ax.set(xlabel="seconds (2 cores)", ylabel="proven gap of the incumbent, % (1e-3: below)", yscale="log",
            title="Branch and bound over the selection")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -113,8 +111,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--node-iterations", type=int, default=NODE_ITERATIONS)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=OUT)
-    ap.add_argument("--keep-stored", action="store_true",
-                    help="use a stored result computed by other code (the tables' current_code says so)")
     a = ap.parse_args(argv)
     settings = {"deadline_s": a.deadline_s, "max_nodes": a.max_nodes, "root_iterations": a.root_iterations,
                 "node_iterations": a.node_iterations, "workers": a.workers}
@@ -129,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     store.mkdir(parents=True, exist_ok=True)
     rows, points = [], []
     for name in names:
-        d = prove(folder / f"{name}.json", plans[name], settings, store, a.keep_stored)
+        d = prove(folder / f"{name}.json", plans[name], settings, store)
         rows.append({**{k: v for k, v in d.items() if k not in ("key", "what", "profile", "regions", "tree")},
                      **{f"regions_{w.replace(' ', '_')}": c for w, c in d["regions"].items()}})
         for t, nodes, bound, inc in d["profile"]:
@@ -137,8 +133,6 @@ def main(argv: list[str] | None = None) -> None:
                            "incumbent": inc, "gap_pct": 100 * (inc - bound) / abs(inc)})
         print(f"{name}: {d['status']}, bound {d['bound']:.6f} of {d['incumbent']:.6f} "
               f"({d['gap_pct']:.4f} %), {d['nodes']} nodes, {d['seconds']:.0f} s", flush=True)
-    if a.instances:  # a partial run: the set's files are written by a run over all of it
-        return
     write_text_atomic(a.out / f"proof_{a.set}.csv", pd.DataFrame(rows).to_csv(index=False))
     profile = pd.DataFrame(points)
     write_text_atomic(a.out / f"proof_{a.set}_profile.csv", profile.to_csv(index=False))

@@ -48,19 +48,3 @@ def test_a_proof_is_stored_with_its_tree_and_read_back(tmp_path):
     again = bench.prove(path, start, {**SETTINGS, "max_nodes": 1}, store)
     assert again["key"] != d["key"] and again["status"] == "budget" and again["nodes"] == 1
 
-
-def test_a_result_of_other_code_is_kept_only_when_asked_and_says_so(tmp_path):
-    inst = _small(8, 10, 4, 0.2, True, 0)
-    path = save_instance(inst, tmp_path / "small.json")
-    start = _first_feasible(inst)
-    store = tmp_path / "proof"
-    store.mkdir()
-    d = bench.prove(path, start, {**SETTINGS, "max_nodes": 1}, store)
-    assert d["current_code"]
-    f = store / "small.json"
-    f.write_text(json.dumps({**json.loads(f.read_text()), "key": "other code", "bound": -2.0}))
-    kept = bench.prove(path, start, {**SETTINGS, "max_nodes": 1}, store, keep_stored=True)
-    assert kept["bound"] == -2.0 and not kept["current_code"]
-    other = bench.prove(path, start, {**SETTINGS, "max_nodes": 2}, store, keep_stored=True)
-    assert other["current_code"] and other["nodes"] > 1  # other settings: recomputed
-    assert bench.prove(path, start, {**SETTINGS, "max_nodes": 2}, store)["current_code"]
