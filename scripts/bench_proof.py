@@ -64,9 +64,8 @@ def best_known_plans(table: Path = RESULTS_DIR / "table1.csv") -> dict[str, list
 def prove(path: Path, sequence: list[int], settings: dict, store: Path) -> dict:
     """One instance's search, or its stored result when the key matches."""
     inst = load_instance(path)
-    what = json.loads(json.dumps([inst.content_hash, sequence, settings]))
-    code = cached_code_version("ckboo.bounds.beam_branch")
-    key = hashlib.sha256(json.dumps([*what, code]).encode()).hexdigest()
+    key = hashlib.sha256(json.dumps([inst.content_hash, sequence, settings,
+                                     cached_code_version("ckboo.bounds.beam_branch")]).encode()).hexdigest()
     f = store / f"{path.stem}.json"
     if f.exists():
         d = json.loads(f.read_text())
@@ -77,7 +76,7 @@ def prove(path: Path, sequence: list[int], settings: dict, store: Path) -> dict:
                          node_iterations=settings["node_iterations"], max_nodes=settings["max_nodes"],
                          deadline=deadline, workers=settings["workers"], progress=True)
     assert math.isclose(evaluate(inst, r.sequence).total, r.incumbent)
-    d = {"key": key, "what": what, "instance": path.stem, "incumbent": r.incumbent, "bound": r.bound,
+    d = {"key": key, "instance": path.stem, "incumbent": r.incumbent, "bound": r.bound,
          "gap_pct": 100 * r.gap, "status": r.status, "nodes": r.nodes, "open": r.open_nodes,
          "leaves": r.leaves, "max_depth": r.max_depth, "fixed_in": r.fixed_in,
          "fixed_out": r.fixed_out, "seconds": r.seconds,
@@ -126,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     rows, points = [], []
     for name in names:
         d = prove(folder / f"{name}.json", plans[name], settings, store)
-        rows.append({**{k: v for k, v in d.items() if k not in ("key", "what", "profile", "regions", "tree")},
+        rows.append({**{k: v for k, v in d.items() if k not in ("key", "profile", "regions", "tree")},
                      **{f"regions_{w.replace(' ', '_')}": c for w, c in d["regions"].items()}})
         for t, nodes, bound, inc in d["profile"]:
             points.append({"instance": name, "t_s": t, "nodes": nodes, "bound": bound,

@@ -70,7 +70,7 @@ class BranchResult:
     bound: float
     incumbent: float
     sequence: tuple[int, ...]
-    status: str  # "optimal" (within PROOF_GAP), "budget" (nodes spent), "deadline"
+    status: str  # "optimal" (within PROOF_GAP), "budget" (nodes spent), "deadline", "no bound"
     nodes: int  # SDP solves, the root included
     open_nodes: int
     leaves: int
